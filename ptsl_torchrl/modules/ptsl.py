@@ -598,12 +598,19 @@ class PTSLBackbone(nn.Module):
                 td = ts.forward_bucketed(xin, plan)
             else:
                 td = ts.forward_gather(xin, ids)
-            y = shared(h)  # (B, n_out)
-            # The activation comes after the sum; the task branch itself has none. A plain sum
-            # rather than addmm: torch.vmap (the twin critics) decomposes a batched addmm into
-            # self * beta + mm * alpha, two extra passes over the (B, H) activations and their
-            # gradients.
-            y = y + (td if up is None else td @ up.weight.t())
+            # The activation comes after the sum; the task branch itself has none.
+            if up is None:
+                y = shared(h) + td  # (B, n_out)
+            else:
+                # SH(h) + P_up(td) = [h ; td] [W_SH ; P_up]^T + b: one matmul with inner size
+                # n_in + D instead of a second one with inner size D (which runs at a fraction
+                # of the speed of the square layers on CPU BLAS) and an add over (B, H); the
+                # backward is one matmul too, and the concatenations cost less than the add.
+                y = torch.nn.functional.linear(
+                    torch.cat([h, td], dim=-1),
+                    torch.cat([shared.weight, up.weight], dim=1),
+                    shared.bias,
+                )  # (B, n_out)
             h = torch.relu(y) if i < self.num_layers else y
             xd_prev, td_prev = xd, td
         return h.reshape(*batch_shape, self.out_dim)
