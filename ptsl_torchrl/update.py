@@ -72,12 +72,19 @@ def make_sac_optimizers(
     critic_lr: float = 3e-4,
     alpha_lr: float = 3e-4,
     betas: tuple[float, float] = (0.9, 0.999),
+    fused: bool | None = None,
 ) -> SACOptimizers:
     """Adam optimizers for the actor, the critic and the temperatures (paper setting: 3e-4 each).
 
     Adam is per-parameter, so one critic optimizer over the critic and its encoders is the same as
     separate optimizers with equal settings (the paper's code keeps a separate one for CARE's
     task encoder, with the same learning rate and betas).
+
+    The fused Adam kernel updates all of an optimizer's tensors in one call. Per-task
+    architectures hold many small parameter tensors (CARE+PTSL: 39 per network, MT-SAC: 8), and
+    the default implementation pays a few element-wise kernel launches per tensor, so fusing is
+    what keeps the optimizer's cost proportional to the parameter count rather than to the
+    tensor count. The result is the same update up to floating-point rounding.
 
     Args:
         loss: the loss module whose parameters are optimized.
@@ -87,6 +94,8 @@ def make_sac_optimizers(
         critic_lr: learning rate of the Q networks.
         alpha_lr: learning rate of ``log_alpha``.
         betas: Adam's betas, for all three.
+        fused: use Adam's fused implementation; ``None`` (default) fuses when every parameter is
+            a floating-point tensor on a device that has the fused kernel (CPU, CUDA).
 
     Returns:
         The three optimizers (``alpha`` is ``None`` when the loss has ``fixed_alpha=True``).
@@ -97,14 +106,25 @@ def make_sac_optimizers(
     for name, lr in (("actor_lr", actor_lr), ("critic_lr", critic_lr), ("alpha_lr", alpha_lr)):
         if not lr > 0:
             raise ValueError(f"{name} must be > 0, got {lr!r}.")
-    alpha = None
+    groups = {
+        "actor": (_trainable(loss.actor_network_params), actor_lr),
+        "critic": (_trainable(loss.qvalue_network_params), critic_lr),
+    }
     if isinstance(loss.log_alpha, nn.Parameter):
-        alpha = Adam([loss.log_alpha], lr=alpha_lr, betas=betas)
+        groups["alpha"] = ([loss.log_alpha], alpha_lr)
+    if fused is None:
+        fused = all(_fusable(p) for params, _ in groups.values() for p in params)
+    optimizers = {
+        name: Adam(params, lr=lr, betas=betas, fused=bool(fused))
+        for name, (params, lr) in groups.items()
+    }
     return SACOptimizers(
-        actor=Adam(_trainable(loss.actor_network_params), lr=actor_lr, betas=betas),
-        critic=Adam(_trainable(loss.qvalue_network_params), lr=critic_lr, betas=betas),
-        alpha=alpha,
+        actor=optimizers["actor"], critic=optimizers["critic"], alpha=optimizers.get("alpha")
     )
+
+
+def _fusable(param: torch.Tensor) -> bool:
+    return param.is_floating_point() and param.device.type in ("cpu", "cuda")
 
 
 def make_sac_update(

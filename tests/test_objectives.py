@@ -476,6 +476,20 @@ def test_update_with_fixed_alpha_and_bad_arguments() -> None:
         make_sac_update(loss, optimizers, SoftUpdate(loss, tau=0.005), order="alternating")
 
 
+def test_optimizers_fuse_by_default_and_match_the_unfused_update() -> None:
+    results = []
+    for fused in (None, False):
+        loss = _make_loss()
+        optimizers = make_sac_optimizers(loss, fused=fused)
+        assert all(o.defaults["fused"] is (fused is None) for o in optimizers)
+        update = make_sac_update(loss, optimizers, SoftUpdate(loss, tau=0.005))
+        torch.manual_seed(5)
+        for _ in range(3):
+            update(_batch(BALANCED))
+        results.append(_flat(loss.actor_network_params))
+    torch.testing.assert_close(results[0], results[1])
+
+
 def test_optimizer_state_round_trip() -> None:
     loss, optimizers, update = _make_update()
     update(_batch(BALANCED))
