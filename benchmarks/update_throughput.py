@@ -6,12 +6,14 @@ soft target update, each with Adam (lr 3e-4), on a task-balanced, task-major bat
 default) so that the task-specific layers take their grouped path.
 
 For every architecture's MT10 and MT50 preset (Meta-World v3 shapes by default) it prints the
-median and the fastest ms/update over the timing rounds and the ratio to MT-SAC on the same
-benchmark, eager and, with ``--compile``, ``torch.compile``-d. The presets are timed interleaved,
+median and the fastest ms/update over the timing rounds, eager and, with ``--compile``,
+``torch.compile``-d, and two ratios on the same benchmark: to MT-SAC at the same parameter
+budget (``mtsac_matched``, widened to the ≈1.87 M parameters of CARE, CARE+PTSL and PTSL-only)
+and to the paper's MT-SAC (``mtsac``, 1.70 M with the v3 state). The presets are timed interleaved,
 in several rounds, so that a shared, noisy machine slows them all alike; the ratios use the
 fastest round by default (``--stat``). The last line is the headline::
 
-    care_ptsl/mtsac ratio: <MT10 eager ms of CARE+PTSL / ms of MT-SAC>
+    care_ptsl/mtsac ratio: <MT10 eager ms of CARE+PTSL / ms of MT-SAC at the same budget>
 
 Examples::
 
@@ -41,8 +43,12 @@ from ptsl_torchrl.params import ACTION_DIM, PRESETS, build_preset, count_paramet
 from ptsl_torchrl.targets import make_target_updater
 from ptsl_torchrl.update import ORDERS, make_sac_optimizers, make_sac_update
 
-ARCHS = ("mtsac", "mtmhsac", "softmod", "care", "care_ptsl", "ptsl")
-BASELINE = "mtsac"
+#: Preset families, ``<family>_<benchmark><state suffix>`` in PRESETS. ``mtsac_matched`` is
+#: MT-SAC widened to the ≈1.87 M parameters of CARE / CARE+PTSL / PTSL-only: "MT-SAC at the same
+#: budget", the baseline of the ratios.
+FAMILIES = ("mtsac", "mtsac_matched", "mtmhsac", "softmod", "care", "care_ptsl", "ptsl")
+BASELINE = "mtsac_matched"
+PAPER_BASELINE = "mtsac"
 STATES = {"v3": "_v3", "v1": ""}
 
 
@@ -56,8 +62,9 @@ class _Case:
     times_ms: list[float] = field(default_factory=list)
 
     @property
-    def arch(self) -> str:
-        return PRESETS[self.preset].arch
+    def family(self) -> str:
+        """The preset's family: its name without the benchmark and state suffixes."""
+        return self.preset.split(f"_{self.benchmark.lower()}")[0]
 
     @property
     def benchmark(self) -> str:
@@ -74,7 +81,7 @@ class _Case:
 
 def default_presets(state: str) -> list[str]:
     """Every architecture's main MT10 and MT50 preset, for the ``v3`` or ``v1`` state."""
-    return [f"{arch}_{bench}{STATES[state]}" for arch in ARCHS for bench in ("mt10", "mt50")]
+    return [f"{fam}_{bench}{STATES[state]}" for fam in FAMILIES for bench in ("mt10", "mt50")]
 
 
 def make_batch(preset: str, batch_size: int, device: torch.device) -> TensorDict:
@@ -161,17 +168,22 @@ def _ms(case: _Case, stat: str) -> float:
     return case.min_ms if stat == "min" else case.median_ms
 
 
-def ratio(cases: Sequence[_Case], case: _Case | None, stat: str) -> float | None:
-    """ms of ``case`` / ms of MT-SAC on the same benchmark and mode (None if either is missing)."""
+def ratio(
+    cases: Sequence[_Case], case: _Case | None, stat: str, baseline: str = BASELINE
+) -> float | None:
+    """ms of ``case`` / ms of the ``baseline`` family on the same benchmark and mode.
+
+    ``None`` if either is missing.
+    """
     if case is None:
         return None
-    base = _find(cases, BASELINE, case.benchmark, case.mode)
+    base = _find(cases, baseline, case.benchmark, case.mode)
     return None if base is None else _ms(case, stat) / _ms(base, stat)
 
 
-def _find(cases: Sequence[_Case], arch: str, benchmark: str, mode: str) -> _Case | None:
+def _find(cases: Sequence[_Case], family: str, benchmark: str, mode: str) -> _Case | None:
     return next(
-        (c for c in cases if (c.arch, c.benchmark, c.mode) == (arch, benchmark, mode)), None
+        (c for c in cases if (c.family, c.benchmark, c.mode) == (family, benchmark, mode)), None
     )
 
 
@@ -188,7 +200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         choices=sorted(PRESETS),
         metavar="PRESET",
-        help="presets to time (default: every arch, MT10+MT50)",
+        help="presets to time (default: every family, MT10+MT50)",
     )
     parser.add_argument(
         "--state",
@@ -271,19 +283,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             case.times_ms.append(time_block(case, args.iters, device, clock))
 
     header = (
-        f"{'preset':24s} {'arch':10s} {'bench':5s} {'params':>10s} {'mode':8s} "
-        f"{'median ms':>10s} {'min ms':>8s} {'/mtsac':>7s}"
+        f"{'preset':26s} {'bench':5s} {'params':>10s} {'mode':8s} "
+        f"{'median ms':>10s} {'min ms':>8s} {'/budget':>8s} {'/mtsac':>7s}"
     )
     print()
     print(header)
     print("-" * len(header))
     for case in cases:
         print(
-            f"{case.preset:24s} {case.arch:10s} {case.benchmark:5s} {case.num_params:>10,} "
+            f"{case.preset:26s} {case.benchmark:5s} {case.num_params:>10,} "
             f"{case.mode:8s} {case.median_ms:>10.1f} {case.min_ms:>8.1f} "
-            f"{_fmt(ratio(cases, case, args.stat)):>7s}"
+            f"{_fmt(ratio(cases, case, args.stat)):>8s} "
+            f"{_fmt(ratio(cases, case, args.stat, PAPER_BASELINE)):>7s}"
         )
-    print(f"(ratios from the {args.stat} over rounds)")
+    print(
+        f"(ratios from the {args.stat} over rounds; /budget: to {BASELINE}, MT-SAC at the same "
+        f"parameter budget; /mtsac: to the paper's {PAPER_BASELINE})"
+    )
     for mode in ("compiled", "eager") if args.compile else ("eager",):
         for arch in ("ptsl", "care_ptsl"):
             mt10, mt50 = (_find(cases, arch, b, mode) for b in ("MT10", "MT50"))
