@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from ptsl_torchrl.modules.layers import BatchedLinear, check_positive, make_mlp, xavier_init_
+from ptsl_torchrl.modules.ptsl import TASK_DISPATCHES, TaskDispatch, task_grouping_enabled
 
 __all__ = ["CAREEncoder", "CARETaskEncoder"]
 
@@ -118,6 +119,13 @@ class CAREEncoder(nn.Module):
         detach_task_encoding_in_attention: see above.
         detach_task_encoding: see above.
         detach_state_encoding: see above.
+        task_dispatch: how each row gets its task's table row (attention weights, mixed
+            bias, ``z``). ``"grouped"``: the batch has the task-major, equal-count layout of
+            :func:`~ptsl_torchrl.modules.grouped_task_ids` and the ``T`` rows are repeated
+            (ids not read; a batch whose size ``T`` does not divide falls back to the gather);
+            ``"bucketed"`` / ``"gather"``: a row gather by id. ``"auto"`` (default): grouped
+            inside a :func:`~ptsl_torchrl.modules.task_grouped` block, gather outside. An
+            attribute, so :func:`~ptsl_torchrl.modules.set_task_dispatch` changes it too.
 
     Attributes:
         task_encoder: :class:`CARETaskEncoder` (language projection + MLP); the paper's parameter
@@ -142,8 +150,13 @@ class CAREEncoder(nn.Module):
         detach_task_encoding_in_attention: bool = False,
         detach_task_encoding: bool = False,
         detach_state_encoding: bool = False,
+        task_dispatch: TaskDispatch = "auto",
     ) -> None:
         super().__init__()
+        if task_dispatch not in TASK_DISPATCHES:
+            raise ValueError(
+                f"task_dispatch must be one of {list(TASK_DISPATCHES)}, got {task_dispatch!r}"
+            )
         check_positive(
             obs_dim=obs_dim,
             num_experts=num_experts,
@@ -159,6 +172,7 @@ class CAREEncoder(nn.Module):
         self.detach_task_encoding_in_attention = bool(detach_task_encoding_in_attention)
         self.detach_task_encoding = bool(detach_task_encoding)
         self.detach_state_encoding = bool(detach_state_encoding)
+        self.task_dispatch = task_dispatch
 
         self.task_encoder = CARETaskEncoder(task_embeddings, task_encoding_dim, hidden_dim)
         # All experts read the same state: layer 1 is one matmul against the K stacked weights.
@@ -194,7 +208,24 @@ class CAREEncoder(nn.Module):
 
     def _weights_and_encoding(self, task_id: Tensor) -> tuple[Tensor, Tensor]:
         w_all, z_all = self._task_tables()
-        return _rows(w_all, task_id), _rows(z_all, task_id)  # (*B, K), (*B, d)
+        return self._rows(w_all, task_id), self._rows(z_all, task_id)  # (*B, K), (*B, d)
+
+    def _rows(self, table: Tensor, task_id: Tensor) -> Tensor:
+        """``table[task_id]``, ``(T, n) -> (*B, n)``."""
+        dispatch = self.task_dispatch
+        if dispatch == "auto":
+            dispatch = "grouped" if task_grouping_enabled() else "gather"
+        num_tasks, n = table.shape
+        per_task, extra = divmod(task_id.numel(), num_tasks)
+        if dispatch == "grouped" and extra == 0:
+            # Task-major with equal counts: repeat each task's row. Unlike a gather, whose
+            # backward scatters B rows back into the table, the backward is a sum over each
+            # task's block.
+            rows = table[:, None, :].expand(num_tasks, per_task, n)
+            return rows.reshape(*task_id.shape, n)
+        # index_select rather than advanced indexing: its backward is an index_add, several
+        # times faster on CPU than the accumulating index_put of ``table[task_id]``.
+        return table.index_select(0, task_id.reshape(-1)).reshape(*task_id.shape, n)
 
     def forward(self, observation: Tensor, task_id: Tensor) -> Tensor:
         """Encode the state of each row with its task's mixture of experts.
@@ -214,7 +245,7 @@ class CAREEncoder(nn.Module):
         # outputs to permute and reduce, and the bias term depends on the task only, so it is
         # mixed on the T table rows. One gather then picks each row's weights, mixed bias and z.
         table = torch.cat([w_all, w_all @ out.bias, z_all], dim=-1)  # (T, K + f + d)
-        w, e_bias, z = _rows(table, task_id).split([k, f, self.task_encoding_dim], dim=-1)
+        w, e_bias, z = self._rows(table, task_id).split([k, f, self.task_encoding_dim], dim=-1)
         h = torch.relu(self.expert_in.forward_shared(observation))  # (*B, K, h)
         hw = (h * w.unsqueeze(-1)).flatten(-2)  # (*B, K h)
         e = hw @ out.weight.flatten(0, 1) + e_bias  # (*B, f)
@@ -225,12 +256,3 @@ class CAREEncoder(nn.Module):
             # the slice too, so that the output carries no grad_fn when e is detached as well.
             z = z.detach()
         return torch.cat([e, z], dim=-1)
-
-
-def _rows(table: Tensor, task_id: Tensor) -> Tensor:
-    """``table[task_id]``, ``(T, n) -> (*B, n)``.
-
-    index_select rather than advanced indexing: its backward is an index_add, several times
-    faster on CPU than the accumulating index_put of ``table[task_id]``.
-    """
-    return table.index_select(0, task_id.reshape(-1)).reshape(*task_id.shape, table.shape[-1])

@@ -6,6 +6,7 @@ import pytest
 import torch
 from torch.func import functional_call, stack_module_state
 
+from ptsl_torchrl.modules import grouped_task_ids, set_task_dispatch, task_grouped
 from ptsl_torchrl.modules.care import CAREEncoder
 from ptsl_torchrl.modules.task_embeddings import load_task_embeddings, metaworld_task_names
 
@@ -156,6 +157,34 @@ def test_detach_choices(mt10_embeddings):
     assert not out.requires_grad
     enc_default = _encoder(mt10_embeddings)
     torch.testing.assert_close(out, enc_default(obs, task_id).detach())
+
+
+# 40: equal blocks of 4; 23: T does not divide, so the grouped path falls back to the gather.
+@pytest.mark.parametrize("batch", [40, 23])
+def test_grouped_rows_match_the_gather(mt10_embeddings, batch):
+    """The grouped path (block repeat of the task rows) against the id gather: values, grads."""
+    results = {}
+    for dispatch in ("gather", "grouped", "auto"):
+        enc = _encoder(mt10_embeddings)
+        assert set_task_dispatch(enc, dispatch) == 1
+        obs = torch.randn(batch, OBS, generator=torch.Generator().manual_seed(3))
+        with task_grouped():
+            out = enc(obs, grouped_task_ids(batch, T))
+        out.pow(2).sum().backward()
+        results[dispatch] = (out, [p.grad for p in enc.parameters()])
+    for dispatch in ("grouped", "auto"):
+        torch.testing.assert_close(results[dispatch][0], results["gather"][0])
+        for got, want in zip(results[dispatch][1], results["gather"][1], strict=True):
+            torch.testing.assert_close(got, want)
+
+
+def test_grouped_dispatch_is_only_taken_inside_task_grouped(mt10_embeddings):
+    enc = _encoder(mt10_embeddings)
+    obs, task_id = _inputs((20,))  # random ids: only the gather is right
+    expected = torch.stack([enc(obs[i : i + 1], task_id[i : i + 1])[0] for i in range(20)])
+    torch.testing.assert_close(enc(obs, task_id), expected)
+    with pytest.raises(ValueError, match="task_dispatch"):
+        _encoder(mt10_embeddings, task_dispatch="sorted")
 
 
 @pytest.mark.parametrize(
