@@ -37,7 +37,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import GymWrapper, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
@@ -174,7 +174,10 @@ class _GoalSchedule(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs.astype(np.float32), reward, terminated, truncated, info
+        # Only the success flag is read by the batched env. The vector env merges every info
+        # entry of every sub-env into arrays at each step: Meta-World's seven entries cost
+        # ≈55 µs per MT10 step, the success flag alone ≈10 µs.
+        return obs.astype(np.float32), reward, terminated, truncated, {"success": info["success"]}
 
     @property
     def goal_index(self) -> int:
@@ -213,6 +216,11 @@ def _make_subenv(
     return _GoalSchedule(env, tasks, mode, seed)
 
 
+def _success_flags(info: dict[str, Any]) -> torch.Tensor:
+    """Meta-World's per-step ``info["success"]`` of every sub-env (0. / 1.) as a bool tensor."""
+    return torch.from_numpy(np.asarray(info["success"]) > 0.5)
+
+
 class _SuccessReader(BaseInfoDictReader):
     """Reads Meta-World's per-step ``info["success"]`` of every sub-env as a bool tensor."""
 
@@ -228,8 +236,7 @@ class _SuccessReader(BaseInfoDictReader):
         if success is None:  # reset steps carry no success flag
             tensordict.set(keys.SUCCESS, self._spec[keys.SUCCESS].zero())
         else:
-            value = torch.as_tensor(np.asarray(success) > 0.5, device=tensordict.device)
-            tensordict.set(keys.SUCCESS, value)
+            tensordict.set(keys.SUCCESS, _success_flags(info_dict).to(tensordict.device))
         return tensordict
 
     def reset(self) -> None:
@@ -330,6 +337,44 @@ class MetaWorldEnv(GymWrapper):
     """
 
     task_names: list[str]
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # One vector-env step written straight into a TensorDict. GymWrapper's generic path
+        # (spec-driven action / observation / reward encoding, done reading, info-dict readers,
+        # a validated TensorDict build) costs more per step than this whole method; every value
+        # below already has the dtype of its spec, and the [T, 1] shape TorchRL expects for
+        # reward and done flags.
+        action = tensordict.get(keys.ACTION).detach().cpu().numpy()
+        obs, reward, terminated, truncated, info = self._env.step(action)
+        terminated = torch.from_numpy(np.asarray(terminated, dtype=np.bool_)).unsqueeze(-1)
+        truncated = torch.from_numpy(np.asarray(truncated, dtype=np.bool_)).unsqueeze(-1)
+        source = {
+            keys.OBSERVATION: torch.from_numpy(np.asarray(obs, dtype=np.float32)),
+            keys.REWARD: torch.from_numpy(np.asarray(reward, dtype=np.float32)).unsqueeze(-1),
+            keys.DONE: terminated | truncated,
+            keys.TERMINATED: terminated,
+            keys.TRUNCATED: truncated,
+            keys.SUCCESS: _success_flags(info),
+        }
+        if self.device.type == "cpu":
+            # The vector env returns fresh arrays every step, so sharing their memory is safe.
+            return TensorDict._new_unsafe(
+                source, batch_size=self.batch_size, device=self.device, nested=False
+            )
+        return TensorDict._new_unsafe(source, batch_size=self.batch_size, nested=False).to(
+            self.device
+        )
+
+    @classmethod
+    def _complete_done(cls, done_spec: Composite, data: TensorDictBase) -> TensorDictBase:
+        # ``_step`` writes all three done flags at their final shape, so TorchRL's generic
+        # completion (a walk over the done spec, run once or twice per step) has nothing to do.
+        shape = (*data.shape, 1)
+        for key in (keys.DONE, keys.TERMINATED, keys.TRUNCATED):
+            value = data.get(key, None)
+            if value is None or value.shape != shape:
+                return super()._complete_done(done_spec, data)
+        return data
 
     def get_goal_state(self) -> list[dict[str, Any]]:
         """Goal-schedule state of every sub-env (for checkpoints)."""
