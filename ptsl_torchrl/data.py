@@ -174,7 +174,9 @@ def make_collector(
         frames_per_batch: frames per yielded batch (a multiple of T); batches are ``[T, steps]``.
         total_frames: stop after this many frames (-1: never).
         init_random_frames: frames collected with random actions first.
-        device: collector device.
+        device: collector device (default: the env's). Giving the collector the env's device
+            keeps its per-step tensordicts on that device instead of clearing it and casting
+            them back before every env step.
         replay_buffer: if given, the collector writes into it and yields ``None``.
     """
     num_tasks = env.batch_size.numel()
@@ -189,7 +191,7 @@ def make_collector(
         frames_per_batch=frames_per_batch,
         total_frames=total_frames,
         init_random_frames=init_random_frames,
-        device=device,
+        device=env.device if device is None else device,
         replay_buffer=replay_buffer,
         # Our policies need no env transform (no recurrent state, no InitTracker).
         auto_register_policy_transforms=False,
