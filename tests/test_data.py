@@ -40,6 +40,16 @@ def test_collector_to_buffer_round_trip_preserves_task_ids(mt10_fixed_env):
     assert torch.equal(stored[keys.TASK_ID], torch.arange(10).expand(6, 10))
 
 
+def test_collector_device_defaults_to_the_env_device(mt10_fixed_env):
+    collector = make_collector(
+        mt10_fixed_env, None, frames_per_batch=10, total_frames=10, init_random_frames=10
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.device == mt10_fixed_env.device
+    assert batch[keys.NEXT].device == mt10_fixed_env.device
+
+
 def test_task_balanced_sampler_equal_counts_task_major():
     rb = make_replay_buffer(num_tasks=5, capacity=100, batch_size=15)
     rb.extend(_fake_batch(5, 7))

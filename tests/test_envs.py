@@ -1,7 +1,10 @@
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
+from torchrl.envs import ActionDiscretizer, GymWrapper
 from torchrl.envs.utils import check_env_specs
 
 from ptsl_torchrl import keys
@@ -51,6 +54,43 @@ def test_truncation_at_max_steps_keeps_final_observation(mt10_fixed_env):
     assert not torch.allclose(last_next, first_of_next_episode)
     # With fixed goals, resets are deterministic: the second episode starts where the first did.
     torch.testing.assert_close(first_of_next_episode, td[keys.OBSERVATION][:, 0])
+
+
+def test_direct_step_matches_the_gym_wrapper_step():
+    # MetaWorldEnv writes its step tensordict itself; it must hold exactly what GymWrapper's
+    # generic step path makes of the same vector-env steps (resets included: 3-step episodes).
+    direct = make_metaworld_env(SMALL, goals="resample", max_episode_steps=3, seed=7)
+    generic = make_metaworld_env(SMALL, goals="resample", max_episode_steps=3, seed=7)
+    generic.base_env._step = functools.partial(GymWrapper._step, generic.base_env)
+    torch.manual_seed(0)
+    a = direct.rollout(8, break_when_any_done=False)
+    torch.manual_seed(0)
+    b = generic.rollout(8, break_when_any_done=False)
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert a[key].dtype == b[key].dtype, key
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_random_actions_match_torchrl_spec_sampling(mt10_fixed_env):
+    torch.manual_seed(3)
+    ours = mt10_fixed_env.rand_action()[keys.ACTION]
+    torch.manual_seed(3)
+    generic = mt10_fixed_env.full_action_spec.rand()[keys.ACTION]
+    assert torch.equal(ours, generic)
+    td = mt10_fixed_env.reset()
+    assert mt10_fixed_env.rand_action(td) is td
+    assert td[keys.ACTION].shape == (10, 4)
+    assert mt10_fixed_env.action_spec.is_in(td[keys.ACTION])
+
+
+def test_random_actions_follow_a_transformed_action_spec():
+    env = make_metaworld_env(SMALL, max_episode_steps=3, seed=0)
+    env.rand_action()  # caches the float box of the untransformed spec
+    env.append_transform(ActionDiscretizer(3))
+    action = env.rand_action()[keys.ACTION]
+    assert action.dtype == torch.int64
+    assert env.action_spec.is_in(action)
 
 
 def _goals_over_episodes(env, episodes: int, steps: int) -> torch.Tensor:

@@ -38,7 +38,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, BoundedContinuous, Categorical, Composite, Unbounded
 from torchrl.envs import GymWrapper, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.envs.transforms import Transform
@@ -52,6 +52,8 @@ __all__ = [
     "REWARD_FUNCTION_VERSIONS",
     "VECTOR_STRATEGIES",
     "AddTaskId",
+    "MetaWorldEnv",
+    "MetaWorldTransformedEnv",
     "benchmark_task_names",
     "make_metaworld_env",
 ]
@@ -391,6 +393,49 @@ class MetaWorldEnv(GymWrapper):
         return [int(g) for g in self._env.get_attr("goal_index")]
 
 
+class MetaWorldTransformedEnv(TransformedEnv):
+    """The ``TransformedEnv`` :func:`make_metaworld_env` returns: its transforms over a
+    :class:`MetaWorldEnv`, with a direct uniform sampler for random actions.
+
+    TorchRL's ``rand_action`` samples through the generic spec machinery (composite spec, then
+    bounded spec, then a new TensorDict merged into the input): ≈50 µs per MT10 step, which a
+    collector pays at every step of its random warm-up. When the action spec is a single float
+    box (ours: ``[-1, 1]^4`` per task, unless a transform changes it) the same draws are made
+    here directly: one ``uniform_`` over the batch, mapped onto ``[low, high]`` as
+    ``Bounded.rand`` does, so a given torch seed gives the same actions either way.
+    """
+
+    def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
+        spec = self.full_action_spec
+        cached = self.__dict__.get("_uniform_action")
+        if cached is None or cached[0] is not spec:
+            # Specs are cached objects (appending a transform builds new ones), so the action
+            # spec is inspected once per spec object, not once per step. Its bounds are read
+            # once too: each read of ``space.low`` / ``space.high`` makes a copy.
+            leaf = spec.get(keys.ACTION, None) if list(spec.keys()) == [keys.ACTION] else None
+            box = None
+            if (
+                type(leaf) in (Bounded, BoundedContinuous)
+                and leaf.dtype.is_floating_point
+                and self.batch_locked
+            ):
+                low, high = leaf.space.low, leaf.space.high
+                box = (leaf.shape, leaf.dtype, leaf.device, low, high, high - low)
+            cached = (spec, box)
+            self.__dict__["_uniform_action"] = cached
+        box = cached[1]
+        if box is None:
+            return super().rand_action(tensordict)
+        shape, dtype, device, low, high, width = box
+        action = torch.empty(shape, dtype=dtype, device=device).uniform_() * width + low
+        # Rounding can land a hair outside the box; clamp it back as Bounded.rand does.
+        action = action.clamp_(low, high)
+        if tensordict is None:
+            return TensorDict({keys.ACTION: action}, batch_size=self.batch_size, device=self.device)
+        tensordict.set(keys.ACTION, action)
+        return tensordict
+
+
 def make_metaworld_env(
     benchmark: str | Sequence[str] = "MT10",
     *,
@@ -402,7 +447,7 @@ def make_metaworld_env(
     vector_strategy: Literal["sync", "async"] = "sync",
     seed: int = 0,
     device: str | torch.device = "cpu",
-) -> TransformedEnv:
+) -> MetaWorldTransformedEnv:
     """Build a Meta-World v3 multi-task benchmark as one batched TorchRL env.
 
     Args:
@@ -428,8 +473,9 @@ def make_metaworld_env(
         device: device of the tensordicts.
 
     Returns:
-        A ``TransformedEnv`` with ``batch_size == [T]``. Its base env (``env.base_env``) has
-        ``task_names`` and ``get_goal_state`` / ``set_goal_state`` for checkpoints.
+        A ``TransformedEnv`` (:class:`MetaWorldTransformedEnv`) with ``batch_size == [T]``. Its
+        base env (``env.base_env``) has ``task_names`` and ``get_goal_state`` /
+        ``set_goal_state`` for checkpoints.
 
     Raises:
         ValueError: on an unknown benchmark / task name, a ``goals`` value not in
@@ -473,7 +519,7 @@ def make_metaworld_env(
     base = MetaWorldEnv(venv, device=device)
     base.task_names = names
     base.set_info_dict_reader(_SuccessReader(len(names), device))
-    env = TransformedEnv(base, AddTaskId(len(names), one_hot=one_hot))
+    env = MetaWorldTransformedEnv(base, AddTaskId(len(names), one_hot=one_hot))
     if normalize_reward:
         env.append_transform(RunningRewardNorm(len(names)))
     return env
