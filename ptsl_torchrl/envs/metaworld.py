@@ -4,9 +4,18 @@ Design (why it is built this way):
 
 * **One gymnasium vector env, wrapped once by TorchRL's ``GymWrapper``.** Stepping all T tasks
   through Meta-World's own ``SyncVectorEnv``/``AsyncVectorEnv`` and wrapping the vector env as a
-  whole costs ≈5-15 % over raw gymnasium, whereas a ``SerialEnv``/``ParallelEnv`` of T single-task
-  TorchRL envs costs ≈40 % (measured in ``benchmarks/collect_throughput.py``). The env therefore
-  has ``batch_size == [T]``: sub-env ``i`` runs task ``i`` in the benchmark's own order.
+  whole costs ≈3-9 % of raw gymnasium's throughput with sync stepping (TorchRL collector / raw
+  0.91-0.97 for MT10 in ``benchmarks/collect_throughput.py``), whereas a
+  ``SerialEnv``/``ParallelEnv`` of T single-task TorchRL envs cost ≈40 % when this design was
+  chosen. The env therefore has ``batch_size == [T]``: sub-env ``i`` runs task ``i`` in the
+  benchmark's own order.
+* **A lean per-step path.** With the simulator taking ≈4-7 ms per MT10 step, every 0.1 ms of
+  Python around it is ≈2 % of throughput. :class:`MetaWorldEnv` therefore writes each step's
+  tensordict directly instead of going through ``GymWrapper``'s generic spec-driven readers,
+  the sub-envs pass on only ``info["success"]`` (the vector env merges every info entry of
+  every sub-env at every step), and :class:`MetaWorldTransformedEnv` draws random actions
+  straight from the action box. Outputs, specs and random draws are the same as through the
+  generic paths (tested).
 * **Autoreset disabled.** gymnasium's default same-step autoreset injects ``final_obs`` /
   ``final_info`` entries and replaces the last observation of an episode by the first one of the
   next. With ``AutoresetMode.DISABLED`` TorchRL drives partial resets itself, so
