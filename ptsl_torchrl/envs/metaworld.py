@@ -355,6 +355,8 @@ class MetaWorldEnv(GymWrapper):
         # a validated TensorDict build) costs more per step than this whole method; every value
         # below already has the dtype of its spec, and the [T, 1] shape TorchRL expects for
         # reward and done flags.
+        if self.wrapper_frame_skip != 1:  # never set by make_metaworld_env
+            return super()._step(tensordict)
         action = tensordict.get(keys.ACTION).detach().cpu().numpy()
         obs, reward, terminated, truncated, info = self._env.step(action)
         terminated = torch.from_numpy(np.asarray(terminated, dtype=np.bool_)).unsqueeze(-1)
@@ -379,7 +381,7 @@ class MetaWorldEnv(GymWrapper):
     @classmethod
     def _complete_done(cls, done_spec: Composite, data: TensorDictBase) -> TensorDictBase:
         # ``_step`` writes all three done flags at their final shape, so TorchRL's generic
-        # completion (a walk over the done spec, run once or twice per step) has nothing to do.
+        # completion (a walk over the done spec, run at every step) has nothing to do then.
         shape = (*data.shape, 1)
         for key in (keys.DONE, keys.TERMINATED, keys.TRUNCATED):
             value = data.get(key, None)
