@@ -8,8 +8,9 @@ Within a round the two sides take turns, one collector batch (50 vector steps) a
 side's time is summed over its turns. A machine whose speed drifts (other jobs starting, stopping,
 sharing the core) then slows both sides alike, so the round's ratio compares them under the same
 load. Timing each side in one block instead let the two land in different load phases: the same
-code measured 0.78 and 0.91 in two runs a minute apart. The table gives the best round of each
-side and the median of the per-round ratios; the per-round ratios are printed too.
+code measured 0.78 and 0.91 in two runs a few minutes apart. The table gives the best round of
+each side and the median of the per-round ratios; the per-round ratios are printed too (they
+still scatter by about ±0.05 on a 2-core machine, see docs/results/benchmarks.md).
 
     python benchmarks/collect_throughput.py --benchmark MT10 --frames 10000 --rounds 3
 

@@ -4,8 +4,8 @@ Design (why it is built this way):
 
 * **One gymnasium vector env, wrapped once by TorchRL's ``GymWrapper``.** Stepping all T tasks
   through Meta-World's own ``SyncVectorEnv``/``AsyncVectorEnv`` and wrapping the vector env as a
-  whole costs ≈3-9 % of raw gymnasium's throughput with sync stepping (TorchRL collector / raw
-  0.91-0.97 for MT10 in ``benchmarks/collect_throughput.py``), whereas a
+  whole costs ≈7 % of raw gymnasium's throughput with sync stepping (TorchRL collector / raw
+  0.93 on average, 0.88-0.97 per run, for MT10 in ``benchmarks/collect_throughput.py``), whereas a
   ``SerialEnv``/``ParallelEnv`` of T single-task TorchRL envs cost ≈40 % when this design was
   chosen. The env therefore has ``batch_size == [T]``: sub-env ``i`` runs task ``i`` in the
   benchmark's own order.
