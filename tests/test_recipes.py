@@ -31,6 +31,13 @@ def tiny(run_dir, *extra: str) -> list[str]:
     ]
 
 
+def small_mtsac(run_dir, *extra):
+    """A tiny MT-SAC run with CSV logging only."""
+    return compose_config(
+        [SMALL, "model=mtsac", "model.hidden_dim=16", "logger=csv", *tiny(run_dir), *extra]
+    )
+
+
 def read_csv(path):
     with open(path) as f:
         return [(int(float(step)), float(value)) for step, value in csv.reader(f)]
@@ -100,16 +107,7 @@ def test_kill_and_resume_gives_the_same_parameters(tmp_path):
 
 
 def test_existing_run_is_not_overwritten(tmp_path):
-    cfg = compose_config(
-        [
-            SMALL,
-            "model=mtsac",
-            "model.hidden_dim=16",
-            "logger=csv",
-            *tiny(tmp_path / "r"),
-            "total_steps=20",
-        ]
-    )
+    cfg = small_mtsac(tmp_path / "r", "total_steps=20")
     train_recipe.train(cfg)
     before = (tmp_path / "r" / "checkpoint.pt").read_bytes()
     with pytest.raises(ConfigError, match="resume=true"):
@@ -118,9 +116,7 @@ def test_existing_run_is_not_overwritten(tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
-    cfg = compose_config(
-        [SMALL, "model=mtsac", "model.hidden_dim=16", "logger=csv", *tiny(tmp_path / "r")]
-    )
+    cfg = small_mtsac(tmp_path / "r")
     real = train_recipe.make_sac_update
 
     def poisoned(*args, **kwargs):
@@ -179,16 +175,7 @@ def test_evaluate_recipe_on_a_saved_checkpoint(tmp_path, capsys):
 
     evaluate_recipe = load_recipe("evaluate")
     run_dir = tmp_path / "r"
-    cfg = compose_config(
-        [
-            SMALL,
-            "model=mtsac",
-            "model.hidden_dim=16",
-            "logger=csv",
-            *tiny(run_dir),
-            "total_steps=20",
-        ]
-    )
+    cfg = small_mtsac(run_dir, "total_steps=20")
     train_recipe.train(cfg)
     assert evaluate_recipe.main([str(run_dir), "--episodes", "2"]) == 0
     out = json.loads((run_dir / "eval_mwplus.json").read_text())
@@ -200,17 +187,7 @@ def test_evaluate_recipe_on_a_saved_checkpoint(tmp_path, capsys):
 
 def test_time_budget_stops_with_a_last_evaluation(tmp_path):
     run_dir = tmp_path / "r"
-    cfg = compose_config(
-        [
-            SMALL,
-            "model=mtsac",
-            "model.hidden_dim=16",
-            "logger=csv",
-            *tiny(run_dir),
-            "total_steps=400",
-            "time_budget_s=0.001",
-        ]
-    )
+    cfg = small_mtsac(run_dir, "total_steps=400", "time_budget_s=0.001")
     out = train_recipe.train(cfg)
     assert out["env_steps"] < 400
     scalars = next((run_dir / "csv").iterdir()) / "scalars"
