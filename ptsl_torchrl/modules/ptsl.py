@@ -61,6 +61,8 @@ from typing import Literal, get_args
 import torch
 from torch import Tensor, nn
 
+from ptsl_torchrl.modules.ptsl_fused import LayerSlots, fused_grouped_ptsl
+
 __all__ = [
     "PTSLBackbone",
     "Residual",
@@ -416,6 +418,10 @@ class PTSLBackbone(nn.Module):
         residual_previous_projection: include ``xd_{i-1}`` in the residual (authors' code).
         task_dispatch: ``"auto"``, ``"grouped"``, ``"bucketed"`` or ``"gather"`` (module
             docstring); an attribute, so it can be changed after construction.
+        fused: on grouped batches with equal per-task counts and ``residual="none"``, run the
+            stack as one autograd function with a hand-written backward
+            (:mod:`ptsl_torchrl.modules.ptsl_fused`: same values and gradients, fewer memory
+            passes) in eager mode; ``False`` keeps the plain autograd ops. An attribute too.
 
     Shapes:
         ``forward(x (*B, I), task_id (*B,)) -> (*B, O)``.
@@ -439,6 +445,7 @@ class PTSLBackbone(nn.Module):
         residual: Residual = "none",
         residual_previous_projection: bool = True,
         task_dispatch: TaskDispatch = "auto",
+        fused: bool = True,
     ) -> None:
         super().__init__()
         _check_positive(
@@ -463,6 +470,9 @@ class PTSLBackbone(nn.Module):
         self.residual = residual
         self.residual_previous_projection = bool(residual_previous_projection)
         self.task_dispatch = task_dispatch
+        if not isinstance(fused, bool):
+            raise ValueError(f"fused must be True or False, got {fused!r}")
+        self.fused = fused
 
         d, t = ptsl_dim, num_tasks
         dims = [in_dim] + [hidden_dim] * num_layers + [out_dim]
@@ -499,6 +509,7 @@ class PTSLBackbone(nn.Module):
             self._up_keys.append(up)
             ts_dims.append((ts_in, d if up is not None else n_out))
         self.task_specific = nn.ModuleList(TaskLinear(t, a, b) for a, b in ts_dims)
+        self._fused_layout = self._make_fused_layout()
 
         self.residual_weights: nn.Parameter | None = None
         self.residual_projection: nn.Linear | None = None
@@ -545,6 +556,43 @@ class PTSLBackbone(nn.Module):
             if self.residual_projection is not None:
                 self.residual_projection.weight.zero_()
 
+    def _make_fused_layout(self) -> tuple[LayerSlots, ...]:
+        """Where each layer's tensors sit in :meth:`_fused_params` (see ``ptsl_fused``)."""
+        names = list(self.projections)
+        base = 2 * len(self.shared)
+        tasks = base + len(names)
+        return tuple(
+            LayerSlots(
+                weight=2 * i,
+                bias=2 * i + 1,
+                down=-1 if down is None else base + names.index(down),
+                up=-1 if up is None else base + names.index(up),
+                task_weight=tasks + 2 * i,
+                task_bias=tasks + 2 * i + 1,
+            )
+            for i, (down, up) in enumerate(zip(self._down_keys, self._up_keys, strict=True))
+        )
+
+    def _fused_params(self) -> list[Tensor]:
+        # Read at call time, not cached: TorchRL swaps parameters in (``to_module``, vmap).
+        params: list[Tensor] = []
+        for layer in self.shared:
+            params += [layer.weight, layer.bias]
+        params += [proj.weight for proj in self.projections.values()]
+        for ts in self.task_specific:
+            params += [ts.weight, ts.bias]
+        return params
+
+    def _use_fused(self, dispatch: str, batch: int) -> bool:
+        return (
+            self.fused
+            and dispatch == "grouped"
+            and self.residual == "none"
+            and batch > 0
+            and batch % self.num_tasks == 0
+            and not torch.compiler.is_compiling()
+        )
+
     def _projection(self, key: str | None) -> nn.Module | None:
         return None if key is None else self.projections[key]
 
@@ -582,6 +630,9 @@ class PTSLBackbone(nn.Module):
         h = x.reshape(-1, x.shape[-1])  # (B, I)
         ids = task_id.reshape(-1).long()  # (B,)
         dispatch = self._resolve_dispatch()
+        if self._use_fused(dispatch, h.shape[0]):
+            out = fused_grouped_ptsl(h, self._fused_params(), self._fused_layout, self.num_tasks)
+            return out.reshape(*batch_shape, self.out_dim)
         plan = _bucket_plan(ids, self.num_tasks) if dispatch == "bucketed" else None
         xd_prev: Tensor | None = None
         td_prev: Tensor | None = None

@@ -224,6 +224,149 @@ def test_vmap_over_stacked_parameters():
             torch.testing.assert_close(out[i], _run(net, x, task_id, "gather"))
 
 
+# ----------------------------------------------------------------------------- fused grouped path
+FUSED_LAYOUTS = {
+    "care_like": {},  # P^0_down kept (in_dim 40), shared projections
+    "raw_state": {"in_dim": 5},  # no P^0_down: TS^0 reads the input
+    "independent": {"shared_projection": False},
+    "wide_output": {"in_dim": 5, "out_dim": 40, "shared_projection": False, "num_layers": 1},
+}
+
+
+def _took_fused_path(y: torch.Tensor) -> bool:
+    """Whether the fused function is among the last few autograd nodes behind ``y``."""
+    nodes, seen = [y.grad_fn], 0
+    while nodes and seen < 8:
+        node = nodes.pop(0)
+        seen += 1
+        if node is None:
+            continue
+        if type(node).__name__ == "_FusedGroupedPTSLBackward":
+            return True
+        nodes += [n for n, _ in node.next_functions]
+    return False
+
+
+def _fused_and_autograd(net, x, task_id, loss_fn):
+    """Output and gradients (input and parameters) of the fused and the autograd path."""
+    results = {}
+    for fused in (True, False):
+        net.fused = fused
+        net.zero_grad()
+        xg = x.detach().clone().requires_grad_(x.requires_grad)
+        with task_grouped():
+            y = net(xg, task_id)
+        assert _took_fused_path(y) == fused
+        loss_fn(y).backward()
+        results[fused] = (
+            y.detach(),
+            None if xg.grad is None else xg.grad.clone(),
+            {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None},
+        )
+    return results[True], results[False]
+
+
+@pytest.mark.parametrize("layout", sorted(FUSED_LAYOUTS))
+def test_fused_matches_autograd(layout):
+    net = _net(**FUSED_LAYOUTS[layout]).double()
+    x = torch.randn(3 * T, net.in_dim, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(3 * T, net.out_dim, dtype=torch.float64)
+    got, want = _fused_and_autograd(
+        net, x, grouped_task_ids(3 * T, T), lambda y: (y * weights).sum()
+    )
+    torch.testing.assert_close(got[0], want[0])
+    torch.testing.assert_close(got[1], want[1])
+    assert got[2].keys() == want[2].keys() == dict(net.named_parameters()).keys()
+    for name in want[2]:
+        torch.testing.assert_close(got[2][name], want[2][name], msg=name)
+
+
+def test_fused_computes_only_the_gradients_asked_for():
+    net = _net().double()
+    x = torch.randn(2 * T, net.in_dim, dtype=torch.float64)
+    task_id = grouped_task_ids(2 * T, T)
+    # Input does not need a gradient (PTSL-only on the raw state): parameter grads still agree.
+    got, want = _fused_and_autograd(net, x, task_id, lambda y: y.square().sum())
+    assert got[1] is None and want[1] is None
+    for name in want[2]:
+        torch.testing.assert_close(got[2][name], want[2][name], msg=name)
+    # Frozen parameters (SACLoss's actor loss through the critics): only the input gradient.
+    net.requires_grad_(False)
+    got, want = _fused_and_autograd(net, x.requires_grad_(), task_id, lambda y: y.square().sum())
+    assert got[2] == want[2] == {}
+    torch.testing.assert_close(got[1], want[1])
+
+
+@pytest.mark.parametrize("batched_input", [False, True])
+def test_fused_under_vmap_matches_autograd(batched_input, monkeypatch):
+    # SACLoss's twin critics: stacked parameters, shared (or per-critic) input.
+    from ptsl_torchrl.modules import ptsl_fused
+
+    ensembles = []
+    forward = ptsl_fused._forward
+
+    def spy(x, *args):
+        ensembles.append(x.shape[0])
+        return forward(x, *args)
+
+    monkeypatch.setattr(ptsl_fused, "_forward", spy)
+    nets = [_net(seed=s).double() for s in range(2)]
+    params, buffers = stack_module_state(nets)
+    base = _net().double()
+    task_id = grouped_task_ids(2 * T, T)
+    shape = (2, 2 * T, DIMS["in_dim"]) if batched_input else (2 * T, DIMS["in_dim"])
+    x = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
+    results = {}
+    for fused in (True, False):
+        base.fused = fused
+        for p in params.values():
+            p.grad = None
+        x.grad = None
+
+        def call(p, b, x):
+            return functional_call(base, (p, b), (x, task_id))
+
+        with task_grouped():
+            out = torch.vmap(call, in_dims=(0, 0, 0 if batched_input else None))(params, buffers, x)
+        out.square().sum().backward()
+        results[fused] = (
+            out.detach(),
+            x.grad.clone(),
+            {k: v.grad.clone() for k, v in params.items()},
+        )
+    assert ensembles == [2]  # one batched call over both critics, none per critic
+    got, want = results[True], results[False]
+    torch.testing.assert_close(got[0], want[0])
+    torch.testing.assert_close(got[1], want[1])
+    for name in want[2]:
+        torch.testing.assert_close(got[2][name], want[2][name], msg=name)
+
+
+def test_fused_falls_back_where_it_does_not_apply():
+    x = torch.randn(2 * T + 1, DIMS["in_dim"])
+    with task_grouped():
+        # Uneven per-task counts, a residual mode, fused switched off, another dispatch.
+        for net, batch in [
+            (_net(), 2 * T + 1),
+            (_net(residual="sum"), 2 * T),
+            (_net(fused=False), 2 * T),
+        ]:
+            y = net(x[:batch], grouped_task_ids(batch, T))
+            assert not _took_fused_path(y)
+    y = _run(_net(), x[: 2 * T], grouped_task_ids(2 * T, T), "gather")
+    assert not _took_fused_path(y)
+
+
+def test_fused_is_once_differentiable():
+    net = _net()
+    x = torch.randn(2 * T, DIMS["in_dim"], requires_grad=True)
+    with task_grouped():
+        y = net(x, grouped_task_ids(2 * T, T))
+    (grad,) = torch.autograd.grad(y.sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError, match=r"once_differentiable|does not require grad"):
+        torch.autograd.grad(grad.sum(), x)
+
+
 # ----------------------------------------------------------------------------- gradient flow
 def _grad_norms(net: PTSLBackbone, steps: int, lr: float = 1e-2) -> list[dict[str, float]]:
     """Per-parameter |grad| max at each of ``steps`` Adam steps on a regression loss."""
@@ -317,6 +460,7 @@ def test_residual_needs_hidden_up_projections():
         ({"ptsl_dim": 0}, "ptsl_dim"),
         ({"num_layers": 0}, "num_layers"),
         ({"shared_projection": "yes"}, "shared_projection"),
+        ({"fused": 1}, "fused must be True or False"),
     ],
 )
 def test_bad_arguments(kwargs, match):
@@ -367,9 +511,12 @@ def test_set_task_dispatch():
 @pytest.mark.slow
 @pytest.mark.filterwarnings(COMPILE_WARNING)
 @pytest.mark.parametrize("path", ["grouped", "bucketed"])
-def test_compile_matches_eager(path):
+@pytest.mark.parametrize("residual", ["learnable_sum", "none"])
+def test_compile_matches_eager(path, residual):
+    # residual="none" on grouped batches runs the fused function in eager mode and the autograd
+    # ops under compile.
     torch._dynamo.reset()
-    net = _net(residual="learnable_sum")
+    net = _net(residual=residual)
     net.task_dispatch = "auto"
     compiled = torch.compile(net, fullgraph=True)
     x = torch.randn(2 * T, DIMS["in_dim"])
