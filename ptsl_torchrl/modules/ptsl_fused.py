@@ -5,25 +5,28 @@
     y_i = [h_i ; td_i] [W_SH^i ; P_up^i]^T + b_i,     td_i = TS^i_j(P_down^i h_i),
 
 one matmul over the concatenation of the layer input and the task branch. Written with autograd
-ops, that costs two memory passes per layer that a plain MLP does not pay: the concatenation
-``[h_i ; td_i]`` in the forward, and in the backward the sum of the two gradients that reach
-``h_i`` (through ``W_SH`` and through ``P_down``). This function removes both:
+ops, that costs memory passes over ``(B, H)`` that a plain MLP does not pay: the concatenation
+``[h_i ; td_i]`` in the forward and, in the backward, the sum of the two gradients that reach
+``h_i`` (through ``W_SH`` and through ``P_down``); under ``torch.vmap`` (SACLoss's twin critics)
+every bias is one more pass, as vmap splits a linear into a batched matmul and an add. Here:
 
 * every layer writes its ReLU output straight into the left part of the next layer's
-  ``[h ; td]`` buffer (``clamp_min(out=...)``), and the task branch fills the right part, so
-  nothing is concatenated;
+  ``[h ; td ; 1]`` buffer (``clamp_min(out=...)``) and the task branch fills the next columns,
+  so nothing is concatenated;
+* the column of ones puts the bias into the GEMM: ``y = [h ; td ; 1] [W_SH ; P_up ; b]^T``, and
+  its gradient comes out of the weight-gradient GEMM;
 * the backward adds the ``P_down`` gradient into the ``W_SH`` one inside the GEMM
-  (``baddbmm_``, accumulate-in-place) instead of in a separate pass, and runs each layer with a
-  fixed handful of batched matmuls and no autograd graph.
+  (``addmm_``/``baddbmm_``, accumulate in place), computes only the gradients asked for (the
+  actor loss runs the critics with frozen parameters), and builds no autograd graph.
 
-It computes exactly what the autograd path computes (tested to float tolerance, values and
-gradients), only for the ``"grouped"`` layout with equal per-task counts and no residual; the
-backbone uses it there in eager mode and keeps the autograd path everywhere else (residual
-modes, uneven counts, the other dispatches, ``torch.compile``, whose fusion makes it moot).
+It computes what the autograd path computes (tested to float tolerance, values and gradients),
+for the ``"grouped"`` layout with equal per-task counts and no residual; the backbone uses it
+there in eager mode and keeps the autograd path everywhere else (residual modes, uneven counts,
+the other dispatches, and ``torch.compile``, which fuses those passes itself).
 
-Every tensor carries a leading ensemble axis ``E`` inside this file: ``E = 1`` for a plain call,
-``E = 2`` for SACLoss's twin critics, whose stacked parameters arrive through ``torch.vmap`` (the
-``vmap`` rule below moves the vmapped axis to the front and runs the same kernels batched).
+Shapes: a plain call works on the stored shapes (``x`` ``(B, I)``, 2-D matmuls). Under
+``torch.vmap`` the ``vmap`` rule moves the vmapped axis of every tensor to the front, as an
+ensemble axis ``E``, and runs the same code with batched matmuls over the stacked weights.
 """
 
 from __future__ import annotations
@@ -58,9 +61,10 @@ def _forward(
 
     Saved, per layer: the ``[h ; td ; 1]`` buffer if the layer has an up projection, else its
     input ``h`` (layer 0's is ``x``, not saved); ``P_down h`` if the layer has a down
-    projection; the concatenated weight ``[W_SH ; P_up ; b]`` if it has an up projection.
+    projection; the concatenated weight ``[W_SH ; P_up ; b]`` if it has an up projection; the
+    pre-activation if the next layer has a buffer.
     """
-    ens, batch, in_dim = x.shape
+    *lead, batch, in_dim = x.shape
     per_task = batch // num_tasks
     last = len(layout) - 1
     saved: list[Tensor] = []
@@ -72,7 +76,7 @@ def _forward(
         """
         if slots.up < 0:
             return None
-        buf = x.new_empty(ens, batch, width + params[slots.up].shape[-1] + 1)
+        buf = x.new_empty(*lead, batch, width + params[slots.up].shape[-1] + 1)
         buf[..., -1] = 1
         return buf
 
@@ -92,29 +96,36 @@ def _forward(
         elif i > 0:
             saved.append(h)
         if slots.down >= 0:
-            xd = torch.bmm(h, params[slots.down].transpose(-1, -2))  # (E, B, D)
+            xd = torch.matmul(h, params[slots.down].mT)  # ([E,] B, D)
             saved.append(xd)
         else:
             xd = h
         td = torch.baddbmm(
-            task_bias.reshape(ens * num_tasks, 1, d_out),
-            xd.reshape(ens * num_tasks, per_task, d_in),
-            task_weight.reshape(ens * num_tasks, d_in, d_out),
-        ).view(ens, batch, d_out)
+            task_bias.reshape(-1, 1, d_out),
+            xd.reshape(-1, per_task, d_in),
+            task_weight.reshape(-1, d_in, d_out),
+        ).view(*lead, batch, d_out)
         if buf is not None:
             buf[..., n_in:-1] = td
-            # (E, n_out, n_in + D + 1)
+            # ([E,] n_out, n_in + D + 1)
             fused_weight = torch.cat([weight, params[slots.up], bias.unsqueeze(-1)], dim=-1)
             saved.append(fused_weight)
-            y = torch.bmm(buf, fused_weight.transpose(-1, -2))
+            y = torch.matmul(buf, fused_weight.mT)
         else:
-            y = torch.baddbmm(bias.unsqueeze(-2), h, weight.transpose(-1, -2))
+            y = torch.matmul(h, weight.mT)
             y += td
+            y += bias.unsqueeze(-2)
         if i == last:
             return y, saved
         # ReLU straight into the next layer's buffer: no separate concatenation pass.
         buf = buffer_for(layout[i + 1], n_out)
-        h = y.clamp_min_(0) if buf is None else torch.clamp_min(y, 0, out=buf[..., :n_out])
+        if buf is None:
+            h = y.clamp_min_(0)
+        else:
+            h = torch.clamp_min(y, 0, out=buf[..., :n_out])
+            # The ReLU mask of the backward is read from the contiguous pre-activation: from
+            # the strided view in the buffer it runs at about half the speed.
+            saved.append(y)
     raise AssertionError("unreachable: a PTSL stack has at least one layer")
 
 
@@ -133,7 +144,7 @@ def _backward(
     Only the gradients asked for are computed: SACLoss's actor loss runs the critics with
     detached parameters and needs the gradient of the action only.
     """
-    ens, batch, in_dim = x.shape
+    *lead, batch, in_dim = x.shape
     per_task = batch // num_tasks
     grads: list[Tensor | None] = [None] * len(params)
 
@@ -146,6 +157,7 @@ def _backward(
 
     # Unpack the saved list into per-layer entries, in forward order.
     layers: list[tuple[Tensor | None, Tensor, Tensor | None, Tensor | None]] = []
+    pre_activations: list[Tensor | None] = []
     pos = 0
     for i, slots in enumerate(layout):
         n_in = in_dim if i == 0 else params[layout[i - 1].weight].shape[-2]
@@ -168,6 +180,11 @@ def _backward(
             fused_weight = saved[pos]
             pos += 1
         layers.append((buf, h, xd, fused_weight))
+        pre = None
+        if i < len(layout) - 1 and layout[i + 1].up >= 0:
+            pre = saved[pos]
+            pos += 1
+        pre_activations.append(pre)
 
     grad = grad_out
     for i in range(len(layout) - 1, -1, -1):
@@ -179,50 +196,56 @@ def _backward(
         task_weight = params[slots.task_weight]
         d_in, d_out = task_weight.shape[-2:]
         if i < len(layout) - 1:
-            # d ReLU: the layer's output is the next layer's input h (saved there).
-            grad_y = torch.ops.aten.threshold_backward(grad, layers[i + 1][1], 0)
+            # d ReLU, masked by the pre-activation or by the output (the next layer's h).
+            pre = pre_activations[i]
+            mask = layers[i + 1][1] if pre is None else pre
+            grad_y = torch.ops.aten.threshold_backward(grad, mask, 0)
         else:
             grad_y = grad
         need_grad_h = i > 0 or needs_input_grad
         weight = params[slots.weight]
         if fused_weight is not None:
             if need(slots.weight, slots.up, slots.bias):
-                # (E, n_out, n_in + D + 1): W_SH, P_up and (from the ones column) b at once.
-                grad_fused = torch.bmm(grad_y.transpose(-1, -2), buf)
+                # ([E,] n_out, n_in + D + 1): W_SH, P_up and (from the ones column) b at once.
+                grad_fused = torch.matmul(grad_y.mT, buf)
                 accumulate(slots.weight, grad_fused[..., :n_in])
                 accumulate(slots.up, grad_fused[..., n_in:-1])
                 accumulate(slots.bias, grad_fused[..., -1])
             # Two GEMMs rather than one against the fused weight: grad_h stays contiguous, so
             # the P_down term below accumulates into it in place.
-            grad_td = torch.bmm(grad_y, params[slots.up])  # (E, B, D)
-            grad_h = torch.bmm(grad_y, weight) if need_grad_h else None
+            grad_td = torch.matmul(grad_y, params[slots.up])  # ([E,] B, D)
+            grad_h = torch.matmul(grad_y, weight) if need_grad_h else None
         else:
             if need(slots.bias):
                 accumulate(slots.bias, grad_y.sum(-2))
             if need(slots.weight):
-                accumulate(slots.weight, torch.bmm(grad_y.transpose(-1, -2), h))
-            grad_h = torch.bmm(grad_y, weight) if need_grad_h else None
+                accumulate(slots.weight, torch.matmul(grad_y.mT, h))
+            grad_h = torch.matmul(grad_y, weight) if need_grad_h else None
             grad_td = grad_y
-        grad_td = grad_td.reshape(ens * num_tasks, per_task, d_out)
-        xd_grouped = xd.reshape(ens * num_tasks, per_task, d_in)
+        grad_td = grad_td.reshape(-1, per_task, d_out)
+        xd_grouped = xd.reshape(-1, per_task, d_in)
         if need(slots.task_weight):
-            grad_tw = torch.bmm(xd_grouped.transpose(-1, -2), grad_td)
-            accumulate(slots.task_weight, grad_tw.view(ens, num_tasks, d_in, d_out))
+            grad_tw = torch.bmm(xd_grouped.mT, grad_td)
+            accumulate(slots.task_weight, grad_tw.view(task_weight.shape))
         if need(slots.task_bias):
-            accumulate(slots.task_bias, grad_td.sum(-2).view(ens, num_tasks, d_out))
+            grad_tb = grad_td.sum(-2)
+            accumulate(slots.task_bias, grad_tb.view(params[slots.task_bias].shape))
         if not need_grad_h and not need(slots.down):
             break
-        grad_xd = torch.bmm(
-            grad_td, task_weight.reshape(ens * num_tasks, d_in, d_out).transpose(-1, -2)
-        ).view(ens, batch, d_in)
+        grad_xd = torch.bmm(grad_td, task_weight.reshape(-1, d_in, d_out).mT).view(
+            *lead, batch, d_in
+        )
         if slots.down >= 0:
             down = params[slots.down]
             if need(slots.down):
-                accumulate(slots.down, torch.bmm(grad_xd.transpose(-1, -2), h))
+                accumulate(slots.down, torch.matmul(grad_xd.mT, h))
             if need_grad_h:
                 # The P_down gradient is added inside the GEMM (beta = 1), not in a pass of its
                 # own.
-                grad_h.baddbmm_(grad_xd, down)
+                if lead:
+                    grad_h.baddbmm_(grad_xd, down)
+                else:
+                    grad_h.addmm_(grad_xd, down)
         elif need_grad_h:
             grad_h += grad_xd
         if not need_grad_h:
@@ -234,25 +257,23 @@ def _backward(
 class _FusedGroupedPTSL(torch.autograd.Function):
     """``(ensemble, layout, num_tasks, x, *params) -> (out, *saved)``.
 
-    ``ensemble=False``: logical shapes (``x`` ``(B, I)``, parameters as stored); ``True``:
-    every tensor has a leading ensemble axis. The extra outputs are the tensors saved for the
-    backward (returned so that ``setup_context`` can keep them); they are non-differentiable.
+    ``ensemble=False``: the stored shapes; ``True``: every tensor has a leading ensemble axis
+    (only the ``vmap`` rule passes ``True``; nested vmaps fold into one axis). The extra outputs
+    are the tensors saved for the backward (returned so that ``setup_context`` can keep them);
+    they are non-differentiable.
     """
 
     @staticmethod
     def forward(
         ensemble: bool, layout: Layout, num_tasks: int, x: Tensor, *params: Tensor
     ) -> tuple[Tensor, ...]:
-        if not ensemble:
-            x = x.unsqueeze(0)
-            params = tuple(p.unsqueeze(0) for p in params)
         out, saved = _forward(x, list(params), layout, num_tasks)
-        return (out if ensemble else out.squeeze(0), *saved)
+        return (out, *saved)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple[Any, ...], output: tuple[Tensor, ...]) -> None:
-        ensemble, layout, num_tasks, x, *params = inputs
-        ctx.ensemble, ctx.layout, ctx.num_tasks = ensemble, layout, num_tasks
+        _, layout, num_tasks, x, *params = inputs
+        ctx.layout, ctx.num_tasks = layout, num_tasks
         ctx.save_for_backward(x, *params, *output[1:])
         ctx.num_params = len(params)
         ctx.mark_non_differentiable(*output[1:])
@@ -266,10 +287,6 @@ class _FusedGroupedPTSL(torch.autograd.Function):
         none = (None,) * (4 + ctx.num_params)
         if grad_out is None:
             return none
-        if not ctx.ensemble:
-            x = x.unsqueeze(0)
-            params = [p.unsqueeze(0) for p in params]
-            grad_out = grad_out.unsqueeze(0)
         grad_x, grads = _backward(
             grad_out,
             x,
@@ -280,9 +297,6 @@ class _FusedGroupedPTSL(torch.autograd.Function):
             ctx.needs_input_grad[3],
             ctx.needs_input_grad[4:],
         )
-        if not ctx.ensemble:
-            grad_x = None if grad_x is None else grad_x.squeeze(0)
-            grads = [None if g is None else g.squeeze(0) for g in grads]
         return (None, None, None, grad_x, *grads)
 
     @staticmethod
