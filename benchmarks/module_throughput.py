@@ -4,7 +4,8 @@ One step is: actor network on ``(observation, task_id)`` and two independently i
 networks on ``(observation, action, task_id)``, summed and back-propagated, at the SAC batch size
 (1280). Ids are task-balanced (the ``grouped_task_ids`` layout) and run inside
 ``task_grouped()``, as the training recipe does. PTSL architectures are also timed on random ids
-(the ``bucketed`` path) and with the authors' per-sample weight gather (``gather``).
+(the ``bucketed`` path) and with the authors' per-sample weight gather (``gather``), and with
+``--autograd-ptsl`` on grouped ids without the backbone's fused function (``autograd``).
 
 Rounds interleave all configurations so that machine noise hits them alike; the best round of
 each is reported (the least disturbed by other load), with the median beside it. Ratios (of
@@ -15,6 +16,7 @@ benchmark.
     python benchmarks/module_throughput.py             # paper presets, MT10 and MT50
     python benchmarks/module_throughput.py --quick     # fewer rounds (about a minute)
     python benchmarks/module_throughput.py --threads 1 --clock cpu   # steadier on a busy machine
+    python benchmarks/module_throughput.py --autograd-ptsl   # + PTSL without its fused function
 
 ``--clock cpu`` times with the process's CPU time instead of the wall clock: on a machine shared
 with other jobs it is far less disturbed by preemption (use it with ``--threads 1``; with more
@@ -35,7 +37,7 @@ from collections.abc import Callable
 import torch
 
 from ptsl_torchrl.models import init_weights_, make_networks
-from ptsl_torchrl.modules import grouped_task_ids, set_task_dispatch, task_grouped
+from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids, set_task_dispatch, task_grouped
 from ptsl_torchrl.modules.task_embeddings import metaworld_task_names
 from ptsl_torchrl.params import ACTION_DIM, PRESETS
 
@@ -46,8 +48,11 @@ BASELINE = "mtsac_matched"
 PTSL_ARCHS = ("care_ptsl", "ptsl")
 
 
-def make_step(name: str, batch_size: int, dispatch: str) -> Callable[[], None]:
-    """A closure running one forward + backward of the preset's actor and twin critics."""
+def make_step(name: str, batch_size: int, dispatch: str, fused: bool = True) -> Callable[[], None]:
+    """A closure running one forward + backward of the preset's actor and twin critics.
+
+    ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``).
+    """
     preset = PRESETS[name]
     actor, q1 = make_networks(
         arch=preset.arch,
@@ -61,6 +66,9 @@ def make_step(name: str, batch_size: int, dispatch: str) -> Callable[[], None]:
     nets = (actor, q1, q2)
     for net in nets:
         set_task_dispatch(net, "auto" if dispatch == "grouped" else dispatch)
+        for module in net.modules():
+            if isinstance(module, PTSLBackbone):
+                module.fused = fused
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(batch_size, preset.observation_dim, generator=gen)
     action = torch.rand(batch_size, ACTION_DIM, generator=gen) * 2 - 1
@@ -94,6 +102,12 @@ def main() -> None:
     )
     parser.add_argument("--no-gather", action="store_true", help="skip the per-sample gather")
     parser.add_argument(
+        "--autograd-ptsl",
+        action="store_true",
+        help="also time the grouped PTSL configs with the backbone's plain autograd ops "
+        "(PTSLBackbone.fused=False): a same-run before/after of the fused function",
+    )
+    parser.add_argument(
         "--clock", choices=["wall", "cpu"], default="wall", help="wall clock or process CPU time"
     )
     args = parser.parse_args()
@@ -108,9 +122,13 @@ def main() -> None:
             name = f"{arch}_{bench.lower()}{suffix}"
             dispatches = ["grouped"]
             if arch in PTSL_ARCHS:
+                dispatches += ["autograd"] if args.autograd_ptsl else []
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
-                configs[(bench, arch, dispatch)] = make_step(name, args.batch_size, dispatch)
+                # "autograd": the grouped path without the fused function.
+                fused = dispatch != "autograd"
+                path = "grouped" if dispatch == "autograd" else dispatch
+                configs[(bench, arch, dispatch)] = make_step(name, args.batch_size, path, fused)
     for step in configs.values():  # warm-up (allocator, first-call overheads)
         step()
         step()
@@ -151,6 +169,12 @@ def main() -> None:
         ms[(bench, "care_ptsl", "grouped")] / ms[(bench, BASELINE, "grouped")]
         for bench in args.benchmarks
     )
+    if args.autograd_ptsl:
+        before = max(
+            ms[(bench, "care_ptsl", "autograd")] / ms[(bench, BASELINE, "grouped")]
+            for bench in args.benchmarks
+        )
+        print(f"care_ptsl/mtsac ratio (autograd PTSL ops): {before:.2f}")
     print(f"care_ptsl/mtsac ratio: {headline:.2f}")
 
 

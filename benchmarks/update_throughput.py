@@ -21,6 +21,7 @@ Examples::
     python benchmarks/update_throughput.py --threads 1 --clock cpu   # steadier on a busy machine
     python benchmarks/update_throughput.py --device cuda --compile
     python benchmarks/update_throughput.py --presets mtsac_mt10_v3 care_ptsl_mt10_v3
+    python benchmarks/update_throughput.py --autograd-ptsl   # + PTSL without its fused function
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from ptsl_torchrl import keys
 from ptsl_torchrl.models import make_qvalue_nets
-from ptsl_torchrl.modules import grouped_task_ids
+from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 from ptsl_torchrl.params import ACTION_DIM, PRESETS, build_preset, count_parameters
 from ptsl_torchrl.targets import make_target_updater
@@ -50,6 +51,10 @@ FAMILIES = ("mtsac", "mtsac_matched", "mtmhsac", "softmod", "care", "care_ptsl",
 BASELINE = "mtsac_matched"
 PAPER_BASELINE = "mtsac"
 STATES = {"v3": "_v3", "v1": ""}
+#: Families with a PTSL backbone, timed a second time with ``--autograd-ptsl``.
+PTSL_FAMILIES = ("care_ptsl", "ptsl")
+#: Mode of those extra cases: the backbone's plain autograd ops instead of its fused function.
+AUTOGRAD_MODE = "autograd"
 
 
 @dataclass
@@ -120,10 +125,17 @@ def build_case(
     compile: bool,
     order: str,
     grouped: bool,
+    fused: bool = True,
 ) -> _Case:
-    """The preset's networks, loss, optimizers, target updater and update function."""
+    """The preset's networks, loss, optimizers, target updater and update function.
+
+    ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``).
+    """
     spec = PRESETS[preset]
     actor, qvalue = build_preset(preset)
+    for module in (*actor.modules(), *qvalue.modules()):
+        if isinstance(module, PTSLBackbone):
+            module.fused = fused
     num_params = count_parameters(actor, qvalue, spec.num_tasks)["paper"]
     loss = MultiTaskSACLoss(
         actor.to(device),
@@ -141,7 +153,8 @@ def build_case(
         compile=compile,
     )
     batch = make_batch(preset, batch_size, device)
-    return _Case(preset, "compiled" if compile else "eager", num_params, update, batch)
+    mode = "compiled" if compile else ("eager" if fused else AUTOGRAD_MODE)
+    return _Case(preset, mode, num_params, update, batch)
 
 
 def _sync(device: torch.device) -> None:
@@ -173,11 +186,12 @@ def ratio(
 ) -> float | None:
     """ms of ``case`` / ms of the ``baseline`` family on the same benchmark and mode.
 
-    ``None`` if either is missing.
+    The autograd-path cases compare with the eager baseline. ``None`` if either is missing.
     """
     if case is None:
         return None
-    base = _find(cases, baseline, case.benchmark, case.mode)
+    mode = "eager" if case.mode == AUTOGRAD_MODE else case.mode
+    base = _find(cases, baseline, case.benchmark, mode)
     return None if base is None else _ms(case, stat) / _ms(base, stat)
 
 
@@ -234,6 +248,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="do not declare the batches task-grouped (arbitrary-id path)",
     )
+    parser.add_argument(
+        "--autograd-ptsl",
+        action="store_true",
+        help="also time the PTSL families with the backbone's plain autograd ops "
+        "(PTSLBackbone.fused=False), interleaved with the rest: a same-run before/after "
+        "of the fused function",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args(argv)
@@ -251,15 +272,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.manual_seed(0)
 
     presets = args.presets or default_presets(args.state)
-    modes = [False, True] if args.compile else [False]
+    # (compile, fused) per timed variant.
+    modes = [(False, True)] + ([(True, True)] if args.compile else [])
+    if args.autograd_ptsl:
+        modes.append((False, False))
     print(
         f"device={device} threads={torch.get_num_threads()} batch={args.batch_size} "
         f"order={args.order} grouped={not args.no_grouped} clock={args.clock} "
         f"torch={torch.__version__}"
     )
     cases = []
-    for compile in modes:
+    for compile, fused in modes:
         for preset in presets:
+            if not fused and not preset.startswith(PTSL_FAMILIES):
+                continue
             case = build_case(
                 preset,
                 batch_size=args.batch_size,
@@ -267,6 +293,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 compile=compile,
                 order=args.order,
                 grouped=not args.no_grouped,
+                fused=fused,
             )
             start = time.perf_counter()
             for _ in range(args.warmup):
@@ -308,6 +335,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.compile:
         value = ratio(cases, _find(cases, "care_ptsl", "MT10", "compiled"), args.stat)
         print(f"care_ptsl/mtsac ratio (compiled): {_fmt(value)}  (target <= 1.15)")
+    if args.autograd_ptsl:
+        value = ratio(cases, _find(cases, "care_ptsl", "MT10", AUTOGRAD_MODE), args.stat)
+        print(f"care_ptsl/mtsac ratio (autograd PTSL ops): {_fmt(value)}")
     value = ratio(cases, _find(cases, "care_ptsl", "MT10", "eager"), args.stat)
     print(f"care_ptsl/mtsac ratio: {_fmt(value)}")
     return 0
