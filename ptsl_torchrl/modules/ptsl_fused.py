@@ -73,12 +73,11 @@ def _forward(
         """The ``[h ; td ; 1]`` buffer of a layer with an up projection, else ``None``.
 
         The column of ones puts the bias inside the GEMM: no broadcast pass over ``(B, H)``.
+        It is written next to ``td`` (below), when those cache lines are already loaded.
         """
         if slots.up < 0:
             return None
-        buf = x.new_empty(*lead, batch, width + params[slots.up].shape[-1] + 1)
-        buf[..., -1] = 1
-        return buf
+        return x.new_empty(*lead, batch, width + params[slots.up].shape[-1] + 1)
 
     buf = buffer_for(layout[0], in_dim)
     if buf is not None:
@@ -107,6 +106,7 @@ def _forward(
         ).view(*lead, batch, d_out)
         if buf is not None:
             buf[..., n_in:-1] = td
+            buf[..., -1] = 1
             # ([E,] n_out, n_in + D + 1)
             fused_weight = torch.cat([weight, params[slots.up], bias.unsqueeze(-1)], dim=-1)
             saved.append(fused_weight)
