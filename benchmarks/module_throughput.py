@@ -110,6 +110,12 @@ def main() -> None:
     parser.add_argument(
         "--clock", choices=["wall", "cpu"], default="wall", help="wall clock or process CPU time"
     )
+    parser.add_argument(
+        "--stat",
+        choices=["min", "paired"],
+        default="min",
+        help="ratios of the fastest rounds, or the median of the per-round ratios",
+    )
     args = parser.parse_args()
     if args.quick:
         args.rounds, args.iters = 3, 3
@@ -142,20 +148,27 @@ def main() -> None:
                 step()
             times[key].append((clock() - start) / args.iters * 1e3)
     ms = {key: min(values) for key, values in times.items()}
+
+    def over(key: tuple[str, str, str], base: tuple[str, str, str]) -> float:
+        # Fastest rounds, or (--stat paired) the median of the per-round ratios.
+        if args.stat == "paired":
+            return statistics.median(a / b for a, b in zip(times[key], times[base], strict=True))
+        return ms[key] / ms[base]
+
     median = {key: statistics.median(values) for key, values in times.items()}
 
     print(
         f"batch {args.batch_size}, {args.threads} threads, {args.rounds} rounds x {args.iters} "
-        f"steps, {args.clock} clock, {args.observation} presets; forward + backward of actor + "
-        "twin critics"
+        f"steps, {args.clock} clock, {args.observation} presets, ratios: {args.stat}; forward + "
+        "backward of actor + twin critics"
     )
     print(
         f"{'benchmark':9s} {'preset':14s} {'task path':9s} {'ms/step':>8s} {'median':>8s} "
         f"{'/ budget':>8s} {'/ mtsac':>8s}"
     )
     for (bench, arch, dispatch), value in ms.items():
-        budget = value / ms[(bench, BASELINE, "grouped")]
-        paper = value / ms[(bench, "mtsac", "grouped")]
+        budget = over((bench, arch, dispatch), (bench, BASELINE, "grouped"))
+        paper = over((bench, arch, dispatch), (bench, "mtsac", "grouped"))
         mid = median[(bench, arch, dispatch)]
         print(
             f"{bench:9s} {arch:14s} {dispatch:9s} {value:8.1f} {mid:8.1f} {budget:8.2f} "
@@ -163,15 +176,15 @@ def main() -> None:
         )
     if "MT10" in args.benchmarks and "MT50" in args.benchmarks:
         for arch in PTSL_ARCHS:
-            ratio = ms[("MT50", arch, "grouped")] / ms[("MT10", arch, "grouped")]
+            ratio = over(("MT50", arch, "grouped"), ("MT10", arch, "grouped"))
             print(f"{arch} MT50/MT10 ratio: {ratio:.2f}")
     headline = max(
-        ms[(bench, "care_ptsl", "grouped")] / ms[(bench, BASELINE, "grouped")]
+        over((bench, "care_ptsl", "grouped"), (bench, BASELINE, "grouped"))
         for bench in args.benchmarks
     )
     if args.autograd_ptsl:
         before = max(
-            ms[(bench, "care_ptsl", "autograd")] / ms[(bench, BASELINE, "grouped")]
+            over((bench, "care_ptsl", "autograd"), (bench, BASELINE, "grouped"))
             for bench in args.benchmarks
         )
         print(f"care_ptsl/mtsac ratio (autograd PTSL ops): {before:.2f}")

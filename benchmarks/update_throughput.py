@@ -11,7 +11,8 @@ median and the fastest ms/update over the timing rounds, eager and, with ``--com
 budget (``mtsac_matched``, widened to the ≈1.87 M parameters of CARE, CARE+PTSL and PTSL-only)
 and to the paper's MT-SAC (``mtsac``, 1.70 M with the v3 state). The presets are timed interleaved,
 in several rounds, so that a shared, noisy machine slows them all alike; the ratios use the
-fastest round by default (``--stat``). The last line is the headline::
+fastest round by default, or the median of the per-round ratios (``--stat paired``, the
+steadier of the two when the load comes in bursts). The last line is the headline::
 
     care_ptsl/mtsac ratio: <MT10 eager ms of CARE+PTSL / ms of MT-SAC at the same budget>
 
@@ -181,6 +182,13 @@ def _ms(case: _Case, stat: str) -> float:
     return case.min_ms if stat == "min" else case.median_ms
 
 
+def _over(case: _Case, base: _Case, stat: str) -> float:
+    """``case`` / ``base``: of their fastest or median rounds, or the median per-round ratio."""
+    if stat == "paired":
+        return statistics.median(a / b for a, b in zip(case.times_ms, base.times_ms, strict=True))
+    return _ms(case, stat) / _ms(base, stat)
+
+
 def ratio(
     cases: Sequence[_Case], case: _Case | None, stat: str, baseline: str = BASELINE
 ) -> float | None:
@@ -192,7 +200,7 @@ def ratio(
         return None
     mode = "eager" if case.mode == AUTOGRAD_MODE else case.mode
     base = _find(cases, baseline, case.benchmark, mode)
-    return None if base is None else _ms(case, stat) / _ms(base, stat)
+    return None if base is None else _over(case, base, stat)
 
 
 def _find(cases: Sequence[_Case], family: str, benchmark: str, mode: str) -> _Case | None:
@@ -229,10 +237,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="3 rounds x 3 updates, 2 warmup")
     parser.add_argument(
         "--stat",
-        choices=("min", "median"),
+        choices=("min", "median", "paired"),
         default="min",
         help="statistic over rounds used for the ratios; min: the least "
-        "disturbed round, the better estimate on a shared machine",
+        "disturbed round, the better estimate on a shared machine; paired: the median of "
+        "the ratios within each round",
     )
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument(
@@ -324,13 +333,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{_fmt(ratio(cases, case, args.stat, PAPER_BASELINE)):>7s}"
         )
     print(
-        f"(ratios from the {args.stat} over rounds; /budget: to {BASELINE}, MT-SAC at the same "
+        f"(ratios: {args.stat} over rounds; /budget: to {BASELINE}, MT-SAC at the same "
         f"parameter budget; /mtsac: to the paper's {PAPER_BASELINE})"
     )
     for mode in ("compiled", "eager") if args.compile else ("eager",):
         for arch in ("ptsl", "care_ptsl"):
             mt10, mt50 = (_find(cases, arch, b, mode) for b in ("MT10", "MT50"))
-            value = _ms(mt50, args.stat) / _ms(mt10, args.stat) if mt10 and mt50 else None
+            value = _over(mt50, mt10, args.stat) if mt10 and mt50 else None
             print(f"{arch} mt50/mt10 ratio ({mode}): {_fmt(value)}  (target <= 1.2)")
     if args.compile:
         value = ratio(cases, _find(cases, "care_ptsl", "MT10", "compiled"), args.stat)
