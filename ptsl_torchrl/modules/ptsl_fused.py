@@ -255,33 +255,37 @@ def _backward(
 
 
 class _FusedGroupedPTSL(torch.autograd.Function):
-    """``(ensemble, layout, num_tasks, x, *params) -> (out, *saved)``.
+    """``(ensemble, layout, num_tasks, x, *params) -> out``.
 
     ``ensemble=False``: the stored shapes; ``True``: every tensor has a leading ensemble axis
-    (only the ``vmap`` rule passes ``True``; nested vmaps fold into one axis). The extra outputs
-    are the tensors saved for the backward (returned so that ``setup_context`` can keep them);
-    they are non-differentiable.
+    (only the ``vmap`` rule passes ``True``; nested vmaps fold into one axis). ``forward``
+    hands the tensors the backward needs to ``setup_context`` as an attribute of ``out``, which
+    ``setup_context`` removes.
     """
 
     @staticmethod
     def forward(
         ensemble: bool, layout: Layout, num_tasks: int, x: Tensor, *params: Tensor
-    ) -> tuple[Tensor, ...]:
+    ) -> Tensor:
         out, saved = _forward(x, list(params), layout, num_tasks)
-        return (out, *saved)
+        # The intermediates ride on the output to setup_context instead of being outputs
+        # themselves: under vmap every output is wrapped and unwrapped, one by one.
+        out._ptsl_saved = saved
+        return out
 
     @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: tuple[Tensor, ...]) -> None:
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Tensor) -> None:
         _, layout, num_tasks, x, *params = inputs
+        saved = output._ptsl_saved
+        del output._ptsl_saved
         ctx.layout, ctx.num_tasks = layout, num_tasks
-        ctx.save_for_backward(x, *params, *output[1:])
+        ctx.save_for_backward(x, *params, *saved)
         ctx.num_params = len(params)
-        ctx.mark_non_differentiable(*output[1:])
         ctx.set_materialize_grads(False)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx: Any, grad_out: Tensor | None, *_: Tensor | None) -> tuple[Tensor | None, ...]:
+    def backward(ctx: Any, grad_out: Tensor | None) -> tuple[Tensor | None, ...]:
         x, *rest = ctx.saved_tensors
         params, saved = rest[: ctx.num_params], rest[ctx.num_params :]
         none = (None,) * (4 + ctx.num_params)
@@ -308,7 +312,7 @@ class _FusedGroupedPTSL(torch.autograd.Function):
         num_tasks: int,
         x: Tensor,
         *params: Tensor,
-    ) -> tuple[tuple[Tensor, ...], tuple[int, ...]]:
+    ) -> tuple[Tensor, int]:
         # The vmapped axis becomes (part of) the ensemble axis: the same batched kernels run
         # on the stacked weights instead of one call per ensemble member.
         size = info.batch_size
@@ -319,10 +323,10 @@ class _FusedGroupedPTSL(torch.autograd.Function):
 
         xs = physical(x, in_dims[3])
         ps = [physical(p, d) for p, d in zip(params, in_dims[4:], strict=True)]
-        outs = _FusedGroupedPTSL.apply(True, layout, num_tasks, xs, *ps)
+        out = _FusedGroupedPTSL.apply(True, layout, num_tasks, xs, *ps)
         if ensemble:
-            outs = tuple(o.unflatten(0, (size, -1)) for o in outs)
-        return tuple(outs), (0,) * len(outs)
+            out = out.unflatten(0, (size, -1))
+        return out, 0
 
 
 def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int) -> Tensor:
@@ -337,4 +341,4 @@ def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_task
     Returns:
         ``(B, O)``, the backbone's output.
     """
-    return _FusedGroupedPTSL.apply(False, layout, num_tasks, x, *params)[0]
+    return _FusedGroupedPTSL.apply(False, layout, num_tasks, x, *params)

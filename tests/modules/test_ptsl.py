@@ -357,6 +357,18 @@ def test_fused_falls_back_where_it_does_not_apply():
     assert not _took_fused_path(y)
 
 
+def test_fused_output_keeps_no_intermediates():
+    # forward hands its intermediates to setup_context on the output; none may stay behind.
+    from ptsl_torchrl.modules.ptsl_fused import fused_grouped_ptsl
+
+    net = _net()
+    x = torch.randn(2 * T, DIMS["in_dim"])
+    for mode in (torch.enable_grad, torch.no_grad, torch.inference_mode):
+        with mode():
+            out = fused_grouped_ptsl(x, net._fused_params(), net._fused_layout, T)
+        assert not hasattr(out, "_ptsl_saved"), mode.__name__
+
+
 def test_fused_is_once_differentiable():
     net = _net()
     x = torch.randn(2 * T, DIMS["in_dim"], requires_grad=True)
