@@ -57,7 +57,7 @@ Layout = tuple[LayerSlots, ...]
 def _forward(
     x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int
 ) -> tuple[Tensor, list[Tensor]]:
-    """Ensemble-form forward. Returns the output and the tensors the backward reads.
+    """The stack on the stored shapes, or with a leading ensemble axis: output, saved tensors.
 
     Saved, per layer: the ``[h ; td ; 1]`` buffer if the layer has an up projection, else its
     input ``h`` (layer 0's is ``x``, not saved); ``P_down h`` if the layer has a down
@@ -139,7 +139,7 @@ def _backward(
     needs_input_grad: bool,
     needs_param_grad: tuple[bool, ...],
 ) -> tuple[Tensor | None, list[Tensor | None]]:
-    """Ensemble-form backward of :func:`_forward`: the input gradient and the parameter ones.
+    """The backward of :func:`_forward`: the input gradient and the parameter ones.
 
     Only the gradients asked for are computed: SACLoss's actor loss runs the critics with
     detached parameters and needs the gradient of the action only.
