@@ -178,6 +178,33 @@ def time_block(
     return 1000.0 * elapsed / iters
 
 
+#: The profiler's names of the matrix products (``--profile``).
+MATMULS = (
+    "aten::mm",
+    "aten::bmm",
+    "aten::addmm",
+    "aten::baddbmm",
+    "aten::addmm_",
+    "aten::baddbmm_",
+)
+
+
+def profile_update(case: _Case, updates: int = 2) -> tuple[float, float, int]:
+    """Summed self time (ms) of all ops and of the matmuls, and the op count, per update."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU]
+    if case.batch.device.type == "cuda":
+        activities.append(ProfilerActivity.CUDA)
+    with profile(activities=activities) as prof:
+        for _ in range(updates):
+            case.update(case.batch)
+    events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
+    total = sum(e.self_cpu_time_total for e in events) / 1000 / updates
+    matmul = sum(e.self_cpu_time_total for e in events if e.key in MATMULS) / 1000 / updates
+    return total, matmul, sum(e.count for e in events) // updates
+
+
 def _ms(case: _Case, stat: str) -> float:
     return case.min_ms if stat == "min" else case.median_ms
 
@@ -266,6 +293,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="also print, per preset, the profiler's summed self time of the ops of one update "
+        "(matmuls and the rest) and their count: the work done, without the Python and "
+        "dispatch time between ops",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.rounds, args.iters, args.warmup = 3, 3, 2
@@ -317,6 +351,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for _ in range(args.rounds):
         for case in cases:
             case.times_ms.append(time_block(case, args.iters, device, clock))
+    profiles = {id(case): profile_update(case) for case in cases} if args.profile else {}
 
     header = (
         f"{'preset':26s} {'bench':5s} {'params':>10s} {'mode':8s} "
@@ -336,6 +371,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"(ratios: {args.stat} over rounds; /budget: to {BASELINE}, MT-SAC at the same "
         f"parameter budget; /mtsac: to the paper's {PAPER_BASELINE})"
     )
+    if profiles:
+        print(f"\n{'preset':26s} {'mode':8s} {'op self ms':>11s} {'matmul ms':>10s} {'ops':>6s}")
+        for case in cases:
+            total, matmul, count = profiles[id(case)]
+            print(f"{case.preset:26s} {case.mode:8s} {total:11.1f} {matmul:10.1f} {count:6d}")
+        print("(one update, profiler self time summed over its ops: no Python or dispatch gaps)")
     for mode in ("compiled", "eager") if args.compile else ("eager",):
         for arch in ("ptsl", "care_ptsl"):
             mt10, mt50 = (_find(cases, arch, b, mode) for b in ("MT10", "MT50"))
