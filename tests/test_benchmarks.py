@@ -1,0 +1,63 @@
+"""Smoke runs of the benchmark scripts at tiny sizes: they keep running and print a headline."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(f"_bench_{name}", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(name: str, argv: list[str], monkeypatch) -> None:
+    module = _load(name)
+    monkeypatch.setattr(sys, "argv", [name, *argv])
+    module.main()
+
+
+def test_update_benchmark_with_both_ptsl_paths(capsys):
+    module = _load("update_throughput")
+    argv = ["--presets", "mtsac_matched_mt10_v3", "care_ptsl_mt10_v3", "--batch-size", "20"]
+    argv += ["--rounds", "2", "--iters", "1", "--warmup", "1", "--autograd-ptsl"]
+    assert module.main([*argv, "--stat", "paired", "--profile"]) == 0
+    out = capsys.readouterr().out
+    assert "autograd" in out and "op self ms" in out
+    assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+
+
+def test_module_benchmark(capsys, monkeypatch):
+    argv = ["--batch-size", "20", "--rounds", "1", "--iters", "1", "--benchmarks", "MT10"]
+    _run(
+        "module_throughput",
+        [*argv, "--no-gather", "--autograd-ptsl", "--stat", "paired"],
+        monkeypatch,
+    )
+    out = capsys.readouterr().out
+    assert "autograd" in out
+    assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+
+
+def test_fused_backbone_benchmark(capsys, monkeypatch):
+    _run(
+        "ptsl_fused_throughput",
+        ["--batch-size", "20", "--rounds", "1", "--iters", "1"],
+        monkeypatch,
+    )
+    out = capsys.readouterr().out
+    assert "twin critics (vmap)" in out
+
+
+def test_fused_backbone_benchmark_rejects_uneven_batches(monkeypatch):
+    with pytest.raises(SystemExit):
+        _run("ptsl_fused_throughput", ["--batch-size", "25"], monkeypatch)
