@@ -4,7 +4,8 @@ Shapes of the CARE+PTSL MT10 presets at batch 1280 on task-grouped ids: the acto
 (``100 -> 326 -> 8``, a plain call) and the twin critic backbones (``154 -> 324 -> 1``, stacked
 parameters run under ``torch.vmap`` as TorchRL's SACLoss runs them). Both variants of each are
 timed in alternation, round after round; the table gives the fastest round and the median of
-the per-round ratios ``fused / autograd``.
+the per-round ratios ``fused / autograd``. The last line is the headline, the larger of the two
+ratios: ``fused/autograd ratio: <value>``.
 
     python benchmarks/ptsl_fused_throughput.py --threads 1 --clock cpu
 """
@@ -90,6 +91,7 @@ def main() -> None:
         f"{args.iters} steps, {args.clock} clock, torch {torch.__version__}"
     )
     print(f"{'backbone':22s} {'fused ms':>9s} {'autograd ms':>12s} {'fused/autograd':>15s}")
+    ratios = {}
     for shape in SHAPES:
         steps = {fused: make_step(shape, args.batch_size, fused) for fused in (True, False)}
         for step in steps.values():
@@ -104,6 +106,8 @@ def main() -> None:
                 times[fused].append((clock() - start) / args.iters * 1e3)
         paired = statistics.median(a / b for a, b in zip(times[True], times[False], strict=True))
         print(f"{shape:22s} {min(times[True]):9.2f} {min(times[False]):12.2f} {paired:15.3f}")
+        ratios[shape] = paired
+    print(f"fused/autograd ratio: {max(ratios.values()):.3f}")
 
 
 if __name__ == "__main__":

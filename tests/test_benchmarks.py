@@ -56,6 +56,7 @@ def test_fused_backbone_benchmark(capsys, monkeypatch):
     )
     out = capsys.readouterr().out
     assert "twin critics (vmap)" in out
+    assert out.strip().splitlines()[-1].startswith("fused/autograd ratio: ")
 
 
 def test_fused_backbone_benchmark_rejects_uneven_batches(monkeypatch):
