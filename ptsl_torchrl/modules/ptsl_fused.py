@@ -255,37 +255,33 @@ def _backward(
 
 
 class _FusedGroupedPTSL(torch.autograd.Function):
-    """``(ensemble, layout, num_tasks, x, *params) -> out``.
+    """``(ensemble, layout, num_tasks, x, *params) -> (out, *saved)``.
 
     ``ensemble=False``: the stored shapes; ``True``: every tensor has a leading ensemble axis
-    (only the ``vmap`` rule passes ``True``; nested vmaps fold into one axis). ``forward``
-    hands the tensors the backward needs to ``setup_context`` as an attribute of ``out``, which
-    ``setup_context`` removes.
+    (only the ``vmap`` rule passes ``True``; nested vmaps fold into one axis). The extra outputs
+    are the tensors saved for the backward (returned so that ``setup_context`` can keep them);
+    they are non-differentiable.
     """
 
     @staticmethod
     def forward(
         ensemble: bool, layout: Layout, num_tasks: int, x: Tensor, *params: Tensor
-    ) -> Tensor:
+    ) -> tuple[Tensor, ...]:
         out, saved = _forward(x, list(params), layout, num_tasks)
-        # The intermediates ride on the output to setup_context instead of being outputs
-        # themselves: under vmap every output is wrapped and unwrapped, one by one.
-        out._ptsl_saved = saved
-        return out
+        return (out, *saved)
 
     @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Tensor) -> None:
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: tuple[Tensor, ...]) -> None:
         _, layout, num_tasks, x, *params = inputs
-        saved = output._ptsl_saved
-        del output._ptsl_saved
         ctx.layout, ctx.num_tasks = layout, num_tasks
-        ctx.save_for_backward(x, *params, *saved)
+        ctx.save_for_backward(x, *params, *output[1:])
         ctx.num_params = len(params)
+        ctx.mark_non_differentiable(*output[1:])
         ctx.set_materialize_grads(False)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx: Any, grad_out: Tensor | None) -> tuple[Tensor | None, ...]:
+    def backward(ctx: Any, grad_out: Tensor | None, *_: Tensor | None) -> tuple[Tensor | None, ...]:
         x, *rest = ctx.saved_tensors
         params, saved = rest[: ctx.num_params], rest[ctx.num_params :]
         none = (None,) * (4 + ctx.num_params)
@@ -312,7 +308,7 @@ class _FusedGroupedPTSL(torch.autograd.Function):
         num_tasks: int,
         x: Tensor,
         *params: Tensor,
-    ) -> tuple[Tensor, int]:
+    ) -> tuple[tuple[Tensor, ...], tuple[int, ...]]:
         # The vmapped axis becomes (part of) the ensemble axis: the same batched kernels run
         # on the stacked weights instead of one call per ensemble member.
         size = info.batch_size
@@ -323,10 +319,10 @@ class _FusedGroupedPTSL(torch.autograd.Function):
 
         xs = physical(x, in_dims[3])
         ps = [physical(p, d) for p, d in zip(params, in_dims[4:], strict=True)]
-        out = _FusedGroupedPTSL.apply(True, layout, num_tasks, xs, *ps)
+        outs = _FusedGroupedPTSL.apply(True, layout, num_tasks, xs, *ps)
         if ensemble:
-            out = out.unflatten(0, (size, -1))
-        return out, 0
+            outs = tuple(o.unflatten(0, (size, -1)) for o in outs)
+        return tuple(outs), (0,) * len(outs)
 
 
 def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int) -> Tensor:
@@ -341,4 +337,4 @@ def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_task
     Returns:
         ``(B, O)``, the backbone's output.
     """
-    return _FusedGroupedPTSL.apply(False, layout, num_tasks, x, *params)
+    return _FusedGroupedPTSL.apply(False, layout, num_tasks, x, *params)[0]

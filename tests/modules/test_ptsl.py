@@ -357,16 +357,29 @@ def test_fused_falls_back_where_it_does_not_apply():
     assert not _took_fused_path(y)
 
 
-def test_fused_output_keeps_no_intermediates():
-    # forward hands its intermediates to setup_context on the output; none may stay behind.
-    from ptsl_torchrl.modules.ptsl_fused import fused_grouped_ptsl
+def test_fused_under_torch_func_grad(monkeypatch):
+    # Functional gradients (torch.func.grad) go through the same backward.
+    from ptsl_torchrl.modules import ptsl_fused
 
-    net = _net()
-    x = torch.randn(2 * T, DIMS["in_dim"])
-    for mode in (torch.enable_grad, torch.no_grad, torch.inference_mode):
-        with mode():
-            out = fused_grouped_ptsl(x, net._fused_params(), net._fused_layout, T)
-        assert not hasattr(out, "_ptsl_saved"), mode.__name__
+    calls = []
+    forward = ptsl_fused._forward
+    monkeypatch.setattr(ptsl_fused, "_forward", lambda *a: calls.append(1) or forward(*a))
+    net = _net().double()
+    x = torch.randn(2 * T, DIMS["in_dim"], dtype=torch.float64)
+    task_id = grouped_task_ids(2 * T, T)
+    params = {name: p.detach() for name, p in net.named_parameters()}
+
+    def loss(p):
+        with task_grouped():
+            return functional_call(net, p, (x, task_id)).square().sum()
+
+    grads = {}
+    for fused in (True, False):
+        net.fused = fused
+        grads[fused] = torch.func.grad(loss)(params)
+    assert len(calls) == 1  # the fused call, then the autograd ops
+    for name in params:
+        torch.testing.assert_close(grads[True][name], grads[False][name], msg=name)
 
 
 def test_fused_is_once_differentiable():
