@@ -19,7 +19,12 @@ import torch
 from torch import Tensor, nn
 
 from ptsl_torchrl.modules.layers import BatchedLinear, check_positive, make_mlp, xavier_init_
-from ptsl_torchrl.modules.ptsl import TASK_DISPATCHES, TaskDispatch, task_grouping_enabled
+from ptsl_torchrl.modules.ptsl import (
+    TASK_DISPATCHES,
+    TaskDispatch,
+    _check_choice,
+    task_grouping_enabled,
+)
 
 __all__ = ["CAREEncoder", "CARETaskEncoder"]
 
@@ -153,10 +158,7 @@ class CAREEncoder(nn.Module):
         task_dispatch: TaskDispatch = "auto",
     ) -> None:
         super().__init__()
-        if task_dispatch not in TASK_DISPATCHES:
-            raise ValueError(
-                f"task_dispatch must be one of {list(TASK_DISPATCHES)}, got {task_dispatch!r}"
-            )
+        _check_choice("task_dispatch", task_dispatch, TASK_DISPATCHES)
         check_positive(
             obs_dim=obs_dim,
             num_experts=num_experts,
