@@ -212,14 +212,22 @@ class CAREEncoder(nn.Module):
         w_all, z_all = self._task_tables()
         return self._rows(w_all, task_id), self._rows(z_all, task_id)  # (*B, K), (*B, d)
 
-    def _rows(self, table: Tensor, task_id: Tensor) -> Tensor:
-        """``table[task_id]``, ``(T, n) -> (*B, n)``."""
+    def _grouped_size(self, task_id: Tensor) -> tuple[int, int] | None:
+        """``(T, B / T)`` if rows take the grouped layout (see ``task_dispatch``), else None."""
         dispatch = self.task_dispatch
         if dispatch == "auto":
             dispatch = "grouped" if task_grouping_enabled() else "gather"
+        per_task, extra = divmod(task_id.numel(), self.num_tasks)
+        if dispatch == "grouped" and extra == 0 and per_task > 0:
+            return self.num_tasks, per_task
+        return None
+
+    def _rows(self, table: Tensor, task_id: Tensor) -> Tensor:
+        """``table[task_id]``, ``(T, n) -> (*B, n)``."""
         num_tasks, n = table.shape
-        per_task, extra = divmod(task_id.numel(), num_tasks)
-        if dispatch == "grouped" and extra == 0:
+        grouped = self._grouped_size(task_id)
+        if grouped is not None:
+            per_task = grouped[1]
             # Task-major with equal counts: repeat each task's row. Unlike a gather, whose
             # backward scatters B rows back into the table, the backward is a sum over each
             # task's block.
@@ -239,15 +247,37 @@ class CAREEncoder(nn.Module):
         Returns:
             ``(*B, feature_dim + task_encoding_dim)``: ``[e ; z]``.
         """
-        k, f = self.num_experts, self.feature_dim
+        k, f, d = self.num_experts, self.feature_dim, self.task_encoding_dim
         w_all, z_all = self._task_tables()
         out = self.expert_out
         # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k:
         # the weighted sum over experts happens inside one (K h -> f) matmul, with no per-expert
         # outputs to permute and reduce, and the bias term depends on the task only, so it is
-        # mixed on the T table rows. One gather then picks each row's weights, mixed bias and z.
-        table = torch.cat([w_all, w_all @ out.bias, z_all], dim=-1)  # (T, K + f + d)
-        w, e_bias, z = self._rows(table, task_id).split([k, f, self.task_encoding_dim], dim=-1)
+        # mixed on the T table rows.
+        e_bias_all = w_all @ out.bias  # (T, f)
+        grouped = self._grouped_size(task_id)
+        if grouped is not None:
+            # Task-major with equal counts: each task's block of P rows is one matmul against
+            # its own weights, and the task rows broadcast over the block (no (B, K + f + d)
+            # row table, and each backward is a sum over the block, not a scatter of B rows).
+            # Softmax weights are positive, so w_k ReLU(s W_k + b_k) = ReLU(s w_k W_k + w_k b_k):
+            # the weights scale the T copies of the small first expert layer instead of the
+            # (B, K h) hidden activations, which saves that pass and two in the backward.
+            num_tasks, per_task = grouped
+            inp = self.expert_in
+            scale = w_all[:, None, :, None]  # (T, 1, K, 1)
+            w_in = (inp.weight.transpose(0, 1)[None] * scale).flatten(-2)  # (T, obs, K h)
+            b_in = (inp.bias[None, None] * scale).flatten(-2)  # (T, 1, K h)
+            obs = observation.reshape(num_tasks, per_task, self.obs_dim)
+            hw = torch.relu(torch.baddbmm(b_in, obs, w_in))  # (T, P, K h) = [w_k h_k]_k
+            e = hw @ out.weight.flatten(0, 1) + e_bias_all[:, None]  # (T, P, f)
+            z = z_all[:, None].expand(num_tasks, per_task, d)
+            if self.detach_state_encoding:
+                e = e.detach()
+            return torch.cat([e, z], dim=-1).view(*task_id.shape, f + d)
+        # One gather picks each row's weights, mixed bias and z.
+        table = torch.cat([w_all, e_bias_all, z_all], dim=-1)  # (T, K + f + d)
+        w, e_bias, z = self._rows(table, task_id).split([k, f, d], dim=-1)
         h = torch.relu(self.expert_in.forward_shared(observation))  # (*B, K, h)
         hw = (h * w.unsqueeze(-1)).flatten(-2)  # (*B, K h)
         e = hw @ out.weight.flatten(0, 1) + e_bias  # (*B, f)

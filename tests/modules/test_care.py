@@ -161,21 +161,56 @@ def test_detach_choices(mt10_embeddings):
 
 # 40: equal blocks of 4; 23: T does not divide, so the grouped path falls back to the gather.
 @pytest.mark.parametrize("batch", [40, 23])
-def test_grouped_rows_match_the_gather(mt10_embeddings, batch):
-    """The grouped path (block repeat of the task rows) against the id gather: values, grads."""
+@pytest.mark.parametrize(
+    "detach",
+    [
+        {},
+        {"detach_task_encoding_in_attention": True},
+        {"detach_task_encoding": True},
+        {"detach_state_encoding": True},
+    ],
+    ids=["none", "attention", "task", "state"],
+)
+def test_grouped_rows_match_the_gather(mt10_embeddings, batch, detach):
+    """The grouped path (task rows broadcast over blocks) against the id gather: values, grads."""
     results = {}
     for dispatch in ("gather", "grouped", "auto"):
-        enc = _encoder(mt10_embeddings)
+        enc = _encoder(mt10_embeddings, **detach)
         assert set_task_dispatch(enc, dispatch) == 1
         obs = torch.randn(batch, OBS, generator=torch.Generator().manual_seed(3))
         with task_grouped():
             out = enc(obs, grouped_task_ids(batch, T))
-        out.pow(2).sum().backward()
+        # Weight e and z differently, so that each part's gradient path is checked.
+        (out.pow(2) * torch.linspace(0.5, 1.5, out.shape[-1])).sum().backward()
         results[dispatch] = (out, [p.grad for p in enc.parameters()])
     for dispatch in ("grouped", "auto"):
         torch.testing.assert_close(results[dispatch][0], results["gather"][0])
         for got, want in zip(results[dispatch][1], results["gather"][1], strict=True):
-            torch.testing.assert_close(got, want)
+            # A part cut off by a detach gets no gradient (None) or, through the gather's
+            # shared row table, an exact zero: the same for the optimiser.
+            if got is None or want is None:
+                assert all(g is None or not g.any() for g in (got, want))
+            else:
+                torch.testing.assert_close(got, want)
+
+
+def test_grouped_path_under_vmap_and_batch_shapes(mt10_embeddings):
+    """Grouped ids with a (T, P) batch shape and under SACLoss's vmap give the gather's values."""
+    encs = [_encoder(mt10_embeddings), _encoder(mt10_embeddings)]
+    torch.manual_seed(1)
+    for p in encs[1].parameters():
+        p.data.normal_(std=0.3)
+    params, buffers = stack_module_state(encs)
+    obs = torch.randn(T, 3, OBS, generator=torch.Generator().manual_seed(4))
+    task_id = grouped_task_ids(3 * T, T).view(T, 3)
+
+    def call(p, b):
+        return functional_call(encs[0], (p, b), (obs, task_id))
+
+    want = torch.stack([e(obs, task_id) for e in encs])  # outside task_grouped: the gather
+    with task_grouped():
+        torch.testing.assert_close(torch.vmap(call)(params, buffers), want)
+        torch.testing.assert_close(encs[1](obs, task_id), want[1])
 
 
 def test_grouped_dispatch_is_only_taken_inside_task_grouped(mt10_embeddings):
