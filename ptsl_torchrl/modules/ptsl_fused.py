@@ -61,8 +61,7 @@ def _forward(
 
     Saved, per layer: the ``[h ; td ; 1]`` buffer if the layer has an up projection, else its
     input ``h`` (layer 0's is ``x``, not saved); ``P_down h`` if the layer has a down
-    projection; the concatenated weight ``[W_SH ; P_up ; b]`` if it has an up projection; the
-    pre-activation if the next layer has a buffer.
+    projection; the pre-activation if the next layer has a buffer.
     """
     *lead, batch, in_dim = x.shape
     per_task = batch // num_tasks
@@ -109,7 +108,6 @@ def _forward(
             buf[..., -1] = 1
             # ([E,] n_out, n_in + D + 1)
             fused_weight = torch.cat([weight, params[slots.up], bias.unsqueeze(-1)], dim=-1)
-            saved.append(fused_weight)
             y = torch.matmul(buf, fused_weight.mT)
         else:
             y = torch.matmul(h, weight.mT)
@@ -152,11 +150,15 @@ def _backward(
         return any(k >= 0 and needs_param_grad[k] for k in indices)
 
     def accumulate(index: int, grad: Tensor) -> None:
-        # Shared projections appear in several layers: their gradients add up.
-        grads[index] = grad if grads[index] is None else grads[index] + grad
+        # Shared projections appear in several layers: their gradients add up, in place (every
+        # tensor stored here was made by this function, none aliases another slot).
+        if grads[index] is None:
+            grads[index] = grad
+        else:
+            grads[index].add_(grad)
 
     # Unpack the saved list into per-layer entries, in forward order.
-    layers: list[tuple[Tensor | None, Tensor, Tensor | None, Tensor | None]] = []
+    layers: list[tuple[Tensor | None, Tensor, Tensor | None]] = []
     pre_activations: list[Tensor | None] = []
     pos = 0
     for i, slots in enumerate(layout):
@@ -175,11 +177,7 @@ def _backward(
         if slots.down >= 0:
             xd = saved[pos]
             pos += 1
-        fused_weight = None
-        if slots.up >= 0:
-            fused_weight = saved[pos]
-            pos += 1
-        layers.append((buf, h, xd, fused_weight))
+        layers.append((buf, h, xd))
         pre = None
         if i < len(layout) - 1 and layout[i + 1].up >= 0:
             pre = saved[pos]
@@ -189,7 +187,7 @@ def _backward(
     grad = grad_out
     for i in range(len(layout) - 1, -1, -1):
         slots = layout[i]
-        buf, h, xd, fused_weight = layers[i]
+        buf, h, xd = layers[i]
         if xd is None:
             xd = h
         n_in = h.shape[-1]
@@ -199,12 +197,13 @@ def _backward(
             # d ReLU, masked by the pre-activation or by the output (the next layer's h).
             pre = pre_activations[i]
             mask = layers[i + 1][1] if pre is None else pre
-            grad_y = torch.ops.aten.threshold_backward(grad, mask, 0)
+            # In place: ``grad`` is this function's own ``grad_h`` of the layer above.
+            grad_y = torch.ops.aten.threshold_backward.grad_input(grad, mask, 0, grad_input=grad)
         else:
             grad_y = grad
         need_grad_h = i > 0 or needs_input_grad
         weight = params[slots.weight]
-        if fused_weight is not None:
+        if buf is not None:
             if need(slots.weight, slots.up, slots.bias):
                 # ([E,] n_out, n_in + D + 1): W_SH, P_up and (from the ones column) b at once.
                 grad_fused = torch.matmul(grad_y.mT, buf)
