@@ -126,11 +126,13 @@ class CAREEncoder(nn.Module):
         detach_state_encoding: see above.
         task_dispatch: how each row gets its task's table row (attention weights, mixed
             bias, ``z``). ``"grouped"``: the batch has the task-major, equal-count layout of
-            :func:`~ptsl_torchrl.modules.grouped_task_ids` and the ``T`` rows are repeated
-            (ids not read; a batch whose size ``T`` does not divide falls back to the gather);
-            ``"bucketed"`` / ``"gather"``: a row gather by id. ``"auto"`` (default): grouped
-            inside a :func:`~ptsl_torchrl.modules.task_grouped` block, gather outside. An
-            attribute, so :func:`~ptsl_torchrl.modules.set_task_dispatch` changes it too.
+            :func:`~ptsl_torchrl.modules.grouped_task_ids`, each task's block of rows runs
+            on its own (attention-scaled) first expert layer and the ``T`` table rows broadcast
+            over the blocks (ids not read; a batch whose size ``T`` does not divide falls
+            back to the gather); ``"bucketed"`` / ``"gather"``: a row gather by id.
+            ``"auto"`` (default): grouped inside a :func:`~ptsl_torchrl.modules.task_grouped`
+            block, gather outside. An attribute, so
+            :func:`~ptsl_torchrl.modules.set_task_dispatch` changes it too.
 
     Attributes:
         task_encoder: :class:`CARETaskEncoder` (language projection + MLP); the paper's parameter
