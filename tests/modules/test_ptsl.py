@@ -342,6 +342,40 @@ def test_fused_under_vmap_matches_autograd(batched_input, monkeypatch):
         torch.testing.assert_close(got[2][name], want[2][name], msg=name)
 
 
+@pytest.mark.parametrize("ensemble", [False, True])
+def test_fused_without_grad_runs_the_stack_directly(ensemble, monkeypatch):
+    # Acting and SACLoss's target values run with grad disabled: no autograd.Function there,
+    # except under vmap, whose batching rule the function provides.
+    from ptsl_torchrl.modules import ptsl_fused
+
+    applied = []
+    apply = ptsl_fused._FusedGroupedPTSL.apply
+    monkeypatch.setattr(
+        ptsl_fused._FusedGroupedPTSL, "apply", lambda *a: applied.append(a[0]) or apply(*a)
+    )
+    nets = [_net(seed=s) for s in range(2)]
+    x = torch.randn(2 * T, DIMS["in_dim"])
+    task_id = grouped_task_ids(2 * T, T)
+    outputs = {}
+    for fused in (True, False):
+        for net in nets:
+            net.fused = fused
+        with torch.no_grad(), task_grouped():
+            if ensemble:
+                params, buffers = stack_module_state(nets)
+
+                def call(p, b):
+                    return functional_call(nets[0], (p, b), (x, task_id))
+
+                outputs[fused] = torch.vmap(call)(params, buffers)
+            else:
+                outputs[fused] = nets[0](x, task_id)
+    torch.testing.assert_close(outputs[True], outputs[False])
+    assert not outputs[True].requires_grad
+    # Under vmap: one batched call of the function (its rule re-enters with ensemble=True).
+    assert applied == ([False, True] if ensemble else [])
+
+
 def test_fused_falls_back_where_it_does_not_apply():
     x = torch.randn(2 * T + 1, DIMS["in_dim"])
     with task_grouped():
