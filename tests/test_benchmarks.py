@@ -62,3 +62,9 @@ def test_fused_backbone_benchmark(capsys, monkeypatch):
 def test_fused_backbone_benchmark_rejects_uneven_batches(monkeypatch):
     with pytest.raises(SystemExit):
         _run("ptsl_fused_throughput", ["--batch-size", "25"], monkeypatch)
+
+
+def test_gemm_alignment_benchmark(capsys, monkeypatch):
+    _run("gemm_alignment", ["--batch-size", "16", "--rounds", "1", "--iters", "1"], monkeypatch)
+    out = capsys.readouterr().out
+    assert "mtsac_matched_mt10" in out and "care_ptsl_mt10" in out
