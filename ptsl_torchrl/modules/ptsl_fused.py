@@ -338,7 +338,7 @@ def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_task
     """
     if not torch.is_grad_enabled() and not torch._C._are_functorch_transforms_active():
         # No graph to record (acting, target values): the stack runs directly, without the
-        # autograd.Function's bookkeeping, which costs a third of a call at acting batch sizes.
+        # autograd.Function's bookkeeping, which weighs most at acting batch sizes.
         # Under vmap the function's rule is still needed to batch the ensemble in one call.
         return _forward(x, params, layout, num_tasks)[0]
     return _FusedGroupedPTSL.apply(False, layout, num_tasks, x, *params)[0]
