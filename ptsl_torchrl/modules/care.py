@@ -274,19 +274,17 @@ class CAREEncoder(nn.Module):
             hw = torch.relu(torch.baddbmm(b_in, obs, w_in))  # (T, P, K h) = [w_k h_k]_k
             e = hw @ out.weight.flatten(0, 1) + e_bias_all[:, None]  # (T, P, f)
             z = z_all[:, None].expand(num_tasks, per_task, d)
-            if self.detach_state_encoding:
-                e = e.detach()
-            return torch.cat([e, z], dim=-1).view(*task_id.shape, f + d)
-        # One gather picks each row's weights, mixed bias and z.
-        table = torch.cat([w_all, e_bias_all, z_all], dim=-1)  # (T, K + f + d)
-        w, e_bias, z = self._rows(table, task_id).split([k, f, d], dim=-1)
-        h = torch.relu(self.expert_in.forward_shared(observation))  # (*B, K, h)
-        hw = (h * w.unsqueeze(-1)).flatten(-2)  # (*B, K h)
-        e = hw @ out.weight.flatten(0, 1) + e_bias  # (*B, f)
+        else:
+            # One gather picks each row's weights, mixed bias and z.
+            table = torch.cat([w_all, e_bias_all, z_all], dim=-1)  # (T, K + f + d)
+            w, e_bias, z = self._rows(table, task_id).split([k, f, d], dim=-1)
+            h = torch.relu(self.expert_in.forward_shared(observation))  # (*B, K, h)
+            hw = (h * w.unsqueeze(-1)).flatten(-2)  # (*B, K h)
+            e = hw @ out.weight.flatten(0, 1) + e_bias  # (*B, f)
         if self.detach_state_encoding:
             e = e.detach()
         if self.detach_task_encoding:
             # z was detached in the table, but the gather is shared with e's weights: detach
             # the slice too, so that the output carries no grad_fn when e is detached as well.
             z = z.detach()
-        return torch.cat([e, z], dim=-1)
+        return torch.cat([e, z], dim=-1).view(*task_id.shape, f + d)

@@ -194,22 +194,28 @@ def test_grouped_rows_match_the_gather(mt10_embeddings, batch, detach):
                 torch.testing.assert_close(got, want)
 
 
-def test_grouped_path_under_vmap_and_batch_shapes(mt10_embeddings):
-    """Grouped ids with a (T, P) batch shape and under SACLoss's vmap give the gather's values."""
-    encs = [_encoder(mt10_embeddings), _encoder(mt10_embeddings)]
+def _twin_encoders(embeddings, obs, task_id):
+    """Two differently initialised encoders and a vmapped call over their stacked parameters."""
+    encs = [_encoder(embeddings), _encoder(embeddings)]
     torch.manual_seed(1)
     for p in encs[1].parameters():
         p.data.normal_(std=0.3)
     params, buffers = stack_module_state(encs)
-    obs = torch.randn(T, 3, OBS, generator=torch.Generator().manual_seed(4))
-    task_id = grouped_task_ids(3 * T, T).view(T, 3)
 
     def call(p, b):
         return functional_call(encs[0], (p, b), (obs, task_id))
 
+    return encs, lambda: torch.vmap(call)(params, buffers)
+
+
+def test_grouped_path_under_vmap_and_batch_shapes(mt10_embeddings):
+    """Grouped ids with a (T, P) batch shape and under SACLoss's vmap give the gather's values."""
+    obs = torch.randn(T, 3, OBS, generator=torch.Generator().manual_seed(4))
+    task_id = grouped_task_ids(3 * T, T).view(T, 3)
+    encs, vmapped = _twin_encoders(mt10_embeddings, obs, task_id)
     want = torch.stack([e(obs, task_id) for e in encs])  # outside task_grouped: the gather
     with task_grouped():
-        torch.testing.assert_close(torch.vmap(call)(params, buffers), want)
+        torch.testing.assert_close(vmapped(), want)
         torch.testing.assert_close(encs[1](obs, task_id), want[1])
 
 
@@ -240,18 +246,9 @@ def test_rejects_bad_arguments(kwargs, match):
 
 def test_vmap_over_stacked_parameters(mt10_embeddings):
     """The pattern TorchRL's SACLoss uses for twin critics: functional_call under vmap."""
-    encs = [_encoder(mt10_embeddings), _encoder(mt10_embeddings)]
-    torch.manual_seed(1)
-    for p in encs[1].parameters():
-        p.data.normal_(std=0.3)
-    params, buffers = stack_module_state(encs)
     obs, task_id = _inputs((T, 3))
-
-    def call(p, b):
-        return functional_call(encs[0], (p, b), (obs, task_id))
-
-    out = torch.vmap(call)(params, buffers)
-    torch.testing.assert_close(out, torch.stack([e(obs, task_id) for e in encs]))
+    encs, vmapped = _twin_encoders(mt10_embeddings, obs, task_id)
+    torch.testing.assert_close(vmapped(), torch.stack([e(obs, task_id) for e in encs]))
 
 
 @pytest.mark.slow
