@@ -253,61 +253,76 @@ def _backward(
     return (grad if needs_input_grad else None), grads
 
 
+class _Call:
+    """One call's static arguments, and the slot that hands the forward's intermediates over.
+
+    ``torch.vmap`` and ``autograd.Function`` walk every argument with pytree at each call: a
+    layout passed as nested named tuples is a few hundred leaves to visit, this object is one.
+    ``setup_context`` sees only inputs and outputs, so the forward leaves the tensors the
+    backward needs in ``saved`` (returning them as extra outputs would make vmap wrap and
+    unwrap each of them).
+    """
+
+    __slots__ = ("layout", "num_tasks", "saved")
+
+    def __init__(self, layout: Layout, num_tasks: int) -> None:
+        self.layout = layout
+        self.num_tasks = num_tasks
+        self.saved: list[Tensor] = []
+
+
 class _FusedGroupedPTSL(torch.autograd.Function):
-    """``(ensemble, layout, num_tasks, x, *params) -> (out, *saved)``.
+    """``(call, ensemble, x, *params) -> out``.
 
     ``ensemble=False``: the stored shapes; ``True``: every tensor has a leading ensemble axis
-    (only the ``vmap`` rule passes ``True``; nested vmaps fold into one axis). The extra outputs
-    are the tensors saved for the backward (returned so that ``setup_context`` can keep them);
-    they are non-differentiable.
+    (only the ``vmap`` rule passes ``True``; nested vmaps fold into one axis). ``call`` is a
+    fresh :class:`_Call`: ``setup_context`` moves the forward's intermediates onto ``ctx``
+    (neither inputs nor outputs, so they are kept as attributes, not through
+    ``save_for_backward``; they live as long as the graph, so a ``retain_graph`` backward can
+    run again).
     """
 
     @staticmethod
-    def forward(
-        ensemble: bool, layout: Layout, num_tasks: int, x: Tensor, *params: Tensor
-    ) -> tuple[Tensor, ...]:
-        out, saved = _forward(x, list(params), layout, num_tasks)
-        return (out, *saved)
+    def forward(call: _Call, ensemble: bool, x: Tensor, *params: Tensor) -> Tensor:
+        out, call.saved = _forward(x, list(params), call.layout, call.num_tasks)
+        return out
 
     @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: tuple[Tensor, ...]) -> None:
-        _, layout, num_tasks, x, *params = inputs
-        ctx.layout, ctx.num_tasks = layout, num_tasks
-        ctx.save_for_backward(x, *params, *output[1:])
-        ctx.num_params = len(params)
-        ctx.mark_non_differentiable(*output[1:])
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Tensor) -> None:
+        call, _, x, *params = inputs
+        ctx.call = call
+        ctx.save_for_backward(x, *params)
+        # Not emptied: under torch.func.grad this runs twice per call (inner and grad level).
+        ctx.intermediates = call.saved
         ctx.set_materialize_grads(False)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx: Any, grad_out: Tensor | None, *_: Tensor | None) -> tuple[Tensor | None, ...]:
-        x, *rest = ctx.saved_tensors
-        params, saved = rest[: ctx.num_params], rest[ctx.num_params :]
-        none = (None,) * (4 + ctx.num_params)
+    def backward(ctx: Any, grad_out: Tensor | None) -> tuple[Tensor | None, ...]:
+        x, *params = ctx.saved_tensors
         if grad_out is None:
-            return none
+            return (None,) * (3 + len(params))
         grad_x, grads = _backward(
             grad_out,
             x,
-            list(params),
-            list(saved),
-            ctx.layout,
-            ctx.num_tasks,
-            ctx.needs_input_grad[3],
-            ctx.needs_input_grad[4:],
+            params,
+            ctx.intermediates,
+            ctx.call.layout,
+            ctx.call.num_tasks,
+            ctx.needs_input_grad[2],
+            ctx.needs_input_grad[3:],
         )
-        return (None, None, None, grad_x, *grads)
+        return (None, None, grad_x, *grads)
 
     @staticmethod
     def vmap(
         info: Any,
         in_dims: tuple[int | None, ...],
+        call: _Call,
         ensemble: bool,
-        layout: Layout,
-        num_tasks: int,
         x: Tensor,
         *params: Tensor,
-    ) -> tuple[tuple[Tensor, ...], tuple[int, ...]]:
+    ) -> tuple[Tensor, int]:
         # The vmapped axis becomes (part of) the ensemble axis: the same batched kernels run
         # on the stacked weights instead of one call per ensemble member.
         size = info.batch_size
@@ -316,12 +331,12 @@ class _FusedGroupedPTSL(torch.autograd.Function):
             t = t.expand(size, *t.shape) if dim is None else t.movedim(dim, 0)
             return t.flatten(0, 1) if ensemble else t
 
-        xs = physical(x, in_dims[3])
-        ps = [physical(p, d) for p, d in zip(params, in_dims[4:], strict=True)]
-        outs = _FusedGroupedPTSL.apply(True, layout, num_tasks, xs, *ps)
+        xs = physical(x, in_dims[2])
+        ps = [physical(p, d) for p, d in zip(params, in_dims[3:], strict=True)]
+        out = _FusedGroupedPTSL.apply(call, True, xs, *ps)
         if ensemble:
-            outs = tuple(o.unflatten(0, (size, -1)) for o in outs)
-        return tuple(outs), (0,) * len(outs)
+            out = out.unflatten(0, (size, -1))
+        return out, 0
 
 
 def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int) -> Tensor:
@@ -341,4 +356,4 @@ def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_task
         # autograd.Function's bookkeeping, which weighs most at acting batch sizes.
         # Under vmap the function's rule is still needed to batch the ensemble in one call.
         return _forward(x, params, layout, num_tasks)[0]
-    return _FusedGroupedPTSL.apply(False, layout, num_tasks, x, *params)[0]
+    return _FusedGroupedPTSL.apply(_Call(layout, num_tasks), False, x, *params)

@@ -351,7 +351,7 @@ def test_fused_without_grad_runs_the_stack_directly(ensemble, monkeypatch):
     applied = []
     apply = ptsl_fused._FusedGroupedPTSL.apply
     monkeypatch.setattr(
-        ptsl_fused._FusedGroupedPTSL, "apply", lambda *a: applied.append(a[0]) or apply(*a)
+        ptsl_fused._FusedGroupedPTSL, "apply", lambda *a: applied.append(a[1]) or apply(*a)
     )
     nets = [_net(seed=s) for s in range(2)]
     x = torch.randn(2 * T, DIMS["in_dim"])
