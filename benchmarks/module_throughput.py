@@ -4,8 +4,9 @@ One step is: actor network on ``(observation, task_id)`` and two independently i
 networks on ``(observation, action, task_id)``, summed and back-propagated, at the SAC batch size
 (1280). Ids are task-balanced (the ``grouped_task_ids`` layout) and run inside
 ``task_grouped()``, as the training recipe does. PTSL architectures are also timed on random ids
-(the ``bucketed`` path) and with the authors' per-sample weight gather (``gather``), and with
-``--autograd-ptsl`` on grouped ids without the backbone's fused function (``autograd``).
+(the ``bucketed`` path) and with the authors' per-sample weight gather (``gather``), with
+``--autograd-ptsl`` on grouped ids without the backbone's fused function (``autograd``), and
+CARE architectures with ``--autograd-care`` without the encoder's fused function (``ag-care``).
 
 Rounds interleave all configurations so that machine noise hits them alike; the best round of
 each is reported (the least disturbed by other load), with the median beside it. Ratios (of
@@ -17,6 +18,7 @@ benchmark.
     python benchmarks/module_throughput.py --quick     # fewer rounds (about a minute)
     python benchmarks/module_throughput.py --threads 1 --clock cpu   # steadier on a busy machine
     python benchmarks/module_throughput.py --autograd-ptsl   # + PTSL without its fused function
+    python benchmarks/module_throughput.py --autograd-care   # + CARE without its fused function
 
 ``--clock cpu`` times with the process's CPU time instead of the wall clock: on a machine shared
 with other jobs it is far less disturbed by preemption (use it with ``--threads 1``; with more
@@ -37,7 +39,13 @@ from collections.abc import Callable
 import torch
 
 from ptsl_torchrl.models import init_weights_, make_networks
-from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids, set_task_dispatch, task_grouped
+from ptsl_torchrl.modules import (
+    CAREEncoder,
+    PTSLBackbone,
+    grouped_task_ids,
+    set_task_dispatch,
+    task_grouped,
+)
 from ptsl_torchrl.modules.task_embeddings import metaworld_task_names
 from ptsl_torchrl.params import ACTION_DIM, PRESETS
 
@@ -46,12 +54,16 @@ from ptsl_torchrl.params import ACTION_DIM, PRESETS
 FAMILIES = ("mtsac", "mtsac_matched", "mtmhsac", "softmod", "care", "care_ptsl", "ptsl")
 BASELINE = "mtsac_matched"
 PTSL_ARCHS = ("care_ptsl", "ptsl")
+CARE_ARCHS = ("care", "care_ptsl")
 
 
-def make_step(name: str, batch_size: int, dispatch: str, fused: bool = True) -> Callable[[], None]:
+def make_step(
+    name: str, batch_size: int, dispatch: str, fused: bool = True, fused_care: bool = True
+) -> Callable[[], None]:
     """A closure running one forward + backward of the preset's actor and twin critics.
 
-    ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``).
+    ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``),
+    ``fused_care=False`` the CARE encoders (``CAREEncoder.fused``).
     """
     preset = PRESETS[name]
     actor, q1 = make_networks(
@@ -69,6 +81,8 @@ def make_step(name: str, batch_size: int, dispatch: str, fused: bool = True) -> 
         for module in net.modules():
             if isinstance(module, PTSLBackbone):
                 module.fused = fused
+            elif isinstance(module, CAREEncoder):
+                module.fused = fused_care
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(batch_size, preset.observation_dim, generator=gen)
     action = torch.rand(batch_size, ACTION_DIM, generator=gen) * 2 - 1
@@ -108,6 +122,12 @@ def main() -> None:
         "(PTSLBackbone.fused=False): a same-run before/after of the fused function",
     )
     parser.add_argument(
+        "--autograd-care",
+        action="store_true",
+        help="also time the grouped CARE configs with the encoder's plain autograd ops "
+        "(CAREEncoder.fused=False): a same-run before/after of its fused function",
+    )
+    parser.add_argument(
         "--clock", choices=["wall", "cpu"], default="wall", help="wall clock or process CPU time"
     )
     parser.add_argument(
@@ -127,14 +147,22 @@ def main() -> None:
         for arch in FAMILIES:
             name = f"{arch}_{bench.lower()}{suffix}"
             dispatches = ["grouped"]
+            if arch in PTSL_ARCHS and args.autograd_ptsl:
+                dispatches.append("autograd")
+            if arch in CARE_ARCHS and args.autograd_care:
+                dispatches.append("ag-care")
             if arch in PTSL_ARCHS:
-                dispatches += ["autograd"] if args.autograd_ptsl else []
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
-                # "autograd": the grouped path without the fused function.
-                fused = dispatch != "autograd"
-                path = "grouped" if dispatch == "autograd" else dispatch
-                configs[(bench, arch, dispatch)] = make_step(name, args.batch_size, path, fused)
+                # "autograd" / "ag-care": the grouped path without the PTSL / CARE fused function.
+                path = "grouped" if dispatch in ("autograd", "ag-care") else dispatch
+                configs[(bench, arch, dispatch)] = make_step(
+                    name,
+                    args.batch_size,
+                    path,
+                    fused=dispatch != "autograd",
+                    fused_care=dispatch != "ag-care",
+                )
     for step in configs.values():  # warm-up (allocator, first-call overheads)
         step()
         step()
@@ -188,6 +216,12 @@ def main() -> None:
             for bench in args.benchmarks
         )
         print(f"care_ptsl/mtsac ratio (autograd PTSL ops): {before:.2f}")
+    if args.autograd_care:
+        before = max(
+            over((bench, "care_ptsl", "ag-care"), (bench, BASELINE, "grouped"))
+            for bench in args.benchmarks
+        )
+        print(f"care_ptsl/mtsac ratio (autograd CARE ops): {before:.2f}")
     print(f"care_ptsl/mtsac ratio: {headline:.2f}")
 
 

@@ -23,6 +23,7 @@ Examples::
     python benchmarks/update_throughput.py --device cuda --compile
     python benchmarks/update_throughput.py --presets mtsac_mt10_v3 care_ptsl_mt10_v3
     python benchmarks/update_throughput.py --autograd-ptsl   # + PTSL without its fused function
+    python benchmarks/update_throughput.py --autograd-care   # + CARE without its fused function
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from ptsl_torchrl import keys
 from ptsl_torchrl.models import make_qvalue_nets
-from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids
+from ptsl_torchrl.modules import CAREEncoder, PTSLBackbone, grouped_task_ids
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 from ptsl_torchrl.params import ACTION_DIM, PRESETS, build_preset, count_parameters
 from ptsl_torchrl.targets import make_target_updater
@@ -56,6 +57,9 @@ STATES = {"v3": "_v3", "v1": ""}
 PTSL_FAMILIES = ("care_ptsl", "ptsl")
 #: Mode of those extra cases: the backbone's plain autograd ops instead of its fused function.
 AUTOGRAD_MODE = "autograd"
+#: Families with a CARE encoder, timed a second time with ``--autograd-care``, in this mode.
+CARE_FAMILIES = ("care",)
+AUTOGRAD_CARE_MODE = "ag-care"
 
 
 @dataclass
@@ -127,16 +131,20 @@ def build_case(
     order: str,
     grouped: bool,
     fused: bool = True,
+    fused_care: bool = True,
 ) -> _Case:
     """The preset's networks, loss, optimizers, target updater and update function.
 
-    ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``).
+    ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``),
+    ``fused_care=False`` the CARE encoders (``CAREEncoder.fused``).
     """
     spec = PRESETS[preset]
     actor, qvalue = build_preset(preset)
     for module in (*actor.modules(), *qvalue.modules()):
         if isinstance(module, PTSLBackbone):
             module.fused = fused
+        elif isinstance(module, CAREEncoder):
+            module.fused = fused_care
     num_params = count_parameters(actor, qvalue, spec.num_tasks)["paper"]
     loss = MultiTaskSACLoss(
         actor.to(device),
@@ -154,7 +162,10 @@ def build_case(
         compile=compile,
     )
     batch = make_batch(preset, batch_size, device)
-    mode = "compiled" if compile else ("eager" if fused else AUTOGRAD_MODE)
+    if compile:
+        mode = "compiled"
+    else:
+        mode = AUTOGRAD_MODE if not fused else AUTOGRAD_CARE_MODE if not fused_care else "eager"
     return _Case(preset, mode, num_params, update, batch)
 
 
@@ -225,7 +236,7 @@ def ratio(
     """
     if case is None:
         return None
-    mode = "eager" if case.mode == AUTOGRAD_MODE else case.mode
+    mode = "eager" if case.mode in (AUTOGRAD_MODE, AUTOGRAD_CARE_MODE) else case.mode
     base = _find(cases, baseline, case.benchmark, mode)
     return None if base is None else _over(case, base, stat)
 
@@ -291,6 +302,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(PTSLBackbone.fused=False), interleaved with the rest: a same-run before/after "
         "of the fused function",
     )
+    parser.add_argument(
+        "--autograd-care",
+        action="store_true",
+        help="also time the CARE families with the encoder's plain autograd ops "
+        "(CAREEncoder.fused=False), interleaved with the rest",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
@@ -315,19 +332,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.manual_seed(0)
 
     presets = args.presets or default_presets(args.state)
-    # (compile, fused) per timed variant.
-    modes = [(False, True)] + ([(True, True)] if args.compile else [])
+    # (compile, fused PTSL, fused CARE) per timed variant.
+    modes = [(False, True, True)] + ([(True, True, True)] if args.compile else [])
     if args.autograd_ptsl:
-        modes.append((False, False))
+        modes.append((False, False, True))
+    if args.autograd_care:
+        modes.append((False, True, False))
     print(
         f"device={device} threads={torch.get_num_threads()} batch={args.batch_size} "
         f"order={args.order} grouped={not args.no_grouped} clock={args.clock} "
         f"torch={torch.__version__}"
     )
     cases = []
-    for compile, fused in modes:
+    for compile, fused, fused_care in modes:
         for preset in presets:
             if not fused and not preset.startswith(PTSL_FAMILIES):
+                continue
+            if not fused_care and not preset.startswith(CARE_FAMILIES):
                 continue
             case = build_case(
                 preset,
@@ -337,6 +358,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 order=args.order,
                 grouped=not args.no_grouped,
                 fused=fused,
+                fused_care=fused_care,
             )
             start = time.perf_counter()
             for _ in range(args.warmup):
@@ -388,6 +410,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.autograd_ptsl:
         value = ratio(cases, _find(cases, "care_ptsl", "MT10", AUTOGRAD_MODE), args.stat)
         print(f"care_ptsl/mtsac ratio (autograd PTSL ops): {_fmt(value)}")
+    if args.autograd_care:
+        value = ratio(cases, _find(cases, "care_ptsl", "MT10", AUTOGRAD_CARE_MODE), args.stat)
+        print(f"care_ptsl/mtsac ratio (autograd CARE ops): {_fmt(value)}")
     value = ratio(cases, _find(cases, "care_ptsl", "MT10", "eager"), args.stat)
     print(f"care_ptsl/mtsac ratio: {_fmt(value)}")
     return 0

@@ -26,13 +26,13 @@ def _run(name: str, argv: list[str], monkeypatch) -> None:
     module.main()
 
 
-def test_update_benchmark_with_both_ptsl_paths(capsys):
+def test_update_benchmark_with_the_autograd_paths(capsys):
     module = _load("update_throughput")
     argv = ["--presets", "mtsac_matched_mt10_v3", "care_ptsl_mt10_v3", "--batch-size", "20"]
     argv += ["--rounds", "2", "--iters", "1", "--warmup", "1", "--autograd-ptsl"]
-    assert module.main([*argv, "--stat", "paired", "--profile"]) == 0
+    assert module.main([*argv, "--autograd-care", "--stat", "paired", "--profile"]) == 0
     out = capsys.readouterr().out
-    assert "autograd" in out and "op self ms" in out
+    assert "autograd PTSL ops" in out and "autograd CARE ops" in out and "op self ms" in out
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 
@@ -40,11 +40,11 @@ def test_module_benchmark(capsys, monkeypatch):
     argv = ["--batch-size", "20", "--rounds", "1", "--iters", "1", "--benchmarks", "MT10"]
     _run(
         "module_throughput",
-        [*argv, "--no-gather", "--autograd-ptsl", "--stat", "paired"],
+        [*argv, "--no-gather", "--autograd-ptsl", "--autograd-care", "--stat", "paired"],
         monkeypatch,
     )
     out = capsys.readouterr().out
-    assert "autograd" in out
+    assert "autograd PTSL ops" in out and "autograd CARE ops" in out
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ptsl_torchrl.modules.care_fused import CARELayout, fused_grouped_care
 from ptsl_torchrl.modules.layers import BatchedLinear, check_positive, make_mlp, xavier_init_
 from ptsl_torchrl.modules.ptsl import (
     TASK_DISPATCHES,
@@ -138,6 +139,10 @@ class CAREEncoder(nn.Module):
         task_encoder: :class:`CARETaskEncoder` (language projection + MLP); the paper's parameter
             count excludes it.
         out_features: ``feature_dim + task_encoding_dim``.
+        fused: on the grouped path, run the whole encoder as one autograd function with a
+            hand-written backward (:mod:`~ptsl_torchrl.modules.care_fused`; default ``True``)
+            instead of autograd ops; same values and gradients. Not used under
+            ``torch.compile``, which fuses the autograd ops itself.
 
     Examples:
         >>> enc = CAREEncoder(obs_dim=12, task_embeddings=torch.randn(10, 384))
@@ -183,6 +188,10 @@ class CAREEncoder(nn.Module):
         self.expert_in = BatchedLinear(num_experts, obs_dim, hidden_dim)
         self.expert_out = BatchedLinear(num_experts, hidden_dim, feature_dim)
         self.attention = make_mlp(task_encoding_dim, hidden_dim, num_experts, 2)
+        self.fused = True
+        self._layout: tuple[CARELayout, list[str]] | None = None
+        self._slots: list[tuple[nn.Module, str]] | None = None
+        self._layout_key: tuple[int, ...] = ()
 
     @property
     def num_tasks(self) -> int:
@@ -239,6 +248,73 @@ class CAREEncoder(nn.Module):
         # times faster on CPU than the accumulating index_put of ``table[task_id]``.
         return table.index_select(0, task_id.reshape(-1)).reshape(*task_id.shape, n)
 
+    def _fused_layout(self) -> tuple[CARELayout, list[str]] | None:
+        """The fused function's layout and the names of its tensors, or None if it can't run.
+
+        The function knows ``Linear``/``ReLU`` stacks only: a task encoder or attention network
+        replaced by something else keeps the autograd path.
+        """
+        # Cached, keyed by the submodules themselves: one replaced later is seen.
+        key = tuple(map(id, self.modules()))
+        if self._layout_key == key:
+            return self._layout
+        self._layout, self._slots, self._layout_key = None, None, key
+        te = self.task_encoder
+        names = ["task_encoder.embeddings"]
+
+        def chain(prefix: str, seq: nn.Module) -> tuple[bool, list] | None:
+            if not isinstance(seq, nn.Sequential):
+                return None
+            leading_relu, layers = False, []
+            for idx, sub in seq.named_children():
+                if isinstance(sub, nn.ReLU) and not sub.inplace:
+                    if layers:
+                        if layers[-1][2]:
+                            return None  # two ReLUs in a row
+                        layers[-1][2] = True
+                    else:
+                        leading_relu = True
+                elif isinstance(sub, nn.Linear) and sub.bias is not None:
+                    names.extend([f"{prefix}.{idx}.weight", f"{prefix}.{idx}.bias"])
+                    layers.append([len(names) - 2, len(names) - 1, False])
+                else:
+                    return None
+            return leading_relu, [tuple(layer) for layer in layers]
+
+        projection = chain("task_encoder.projection", te.projection)
+        mlp = chain("task_encoder.mlp", te.mlp)
+        attention = chain("attention", self.attention)
+        if projection is None or mlp is None or attention is None or mlp[0] or attention[0]:
+            return None
+        if not projection[1] or not projection[1][-1][2]:
+            return None  # the projection must end in a ReLU for the two stacks to chain
+        names += ["expert_in.weight", "expert_in.bias", "expert_out.weight", "expert_out.bias"]
+        n = len(names)
+        layout = CARELayout(
+            embeddings=0,
+            input_relu=projection[0],
+            task_chain=(*projection[1], *mlp[1]),
+            attention_chain=tuple(attention[1]),
+            expert_in=(n - 4, n - 3),
+            expert_out=(n - 2, n - 1),
+            num_tasks=self.num_tasks,
+            detach_task_encoding=self.detach_task_encoding,
+            detach_task_encoding_in_attention=self.detach_task_encoding_in_attention,
+            detach_state_encoding=self.detach_state_encoding,
+        )
+        self._layout = (layout, names)
+        return self._layout
+
+    def _fused_params(self, names: list[str]) -> list[Tensor]:
+        # Looked up at call time, not cached: TorchRL swaps parameters in (to_module, vmap),
+        # as plain tensors, which get_parameter would refuse.
+        if self._slots is None:
+            self._slots = [
+                (self.get_submodule(mod), attr)
+                for mod, _, attr in (name.rpartition(".") for name in names)
+            ]
+        return [getattr(mod, attr) for mod, attr in self._slots]
+
     def forward(self, observation: Tensor, task_id: Tensor) -> Tensor:
         """Encode the state of each row with its task's mixture of experts.
 
@@ -250,6 +326,19 @@ class CAREEncoder(nn.Module):
             ``(*B, feature_dim + task_encoding_dim)``: ``[e ; z]``.
         """
         k, f, d = self.num_experts, self.feature_dim, self.task_encoding_dim
+        grouped = self._grouped_size(task_id)
+        if grouped is not None and self.fused and not torch.compiler.is_compiling():
+            fused = self._fused_layout()
+            if fused is not None:
+                layout, names = fused
+                layout = layout._replace(
+                    detach_task_encoding=self.detach_task_encoding,
+                    detach_task_encoding_in_attention=self.detach_task_encoding_in_attention,
+                    detach_state_encoding=self.detach_state_encoding,
+                )
+                obs = observation.reshape(-1, self.obs_dim)
+                out = fused_grouped_care(obs, self._fused_params(names), layout)
+                return out.view(*task_id.shape, f + d)
         w_all, z_all = self._task_tables()
         out = self.expert_out
         # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k:
@@ -257,7 +346,6 @@ class CAREEncoder(nn.Module):
         # outputs to permute and reduce, and the bias term depends on the task only, so it is
         # mixed on the T table rows.
         e_bias_all = w_all @ out.bias  # (T, f)
-        grouped = self._grouped_size(task_id)
         if grouped is not None:
             # Task-major with equal counts: each task's block of P rows is one matmul against
             # its own weights, and the task rows broadcast over the block (no (B, K + f + d)

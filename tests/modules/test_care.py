@@ -262,3 +262,133 @@ def test_compile_matches_eager(mt10_embeddings):
 
 if __name__ == "__main__":
     pytest.main([__file__])
+
+
+DETACH_OPTIONS = {
+    "none": {},
+    "attention": {"detach_task_encoding_in_attention": True},
+    "task": {"detach_task_encoding": True},
+    "state": {"detach_state_encoding": True},
+}
+
+
+def _random_encoder(embeddings, seed, **detach):
+    """A float64 encoder with every tensor random (biases too: zero ones hide gradient terms)."""
+    enc = _encoder(embeddings.double(), **detach).double()
+    torch.manual_seed(seed)
+    for p in enc.parameters():
+        p.data.normal_(std=0.3)
+    return enc
+
+
+def _count_fused_calls(monkeypatch):
+    from ptsl_torchrl.modules import care_fused
+
+    calls = []
+    forward = care_fused._forward
+    monkeypatch.setattr(care_fused, "_forward", lambda *a: calls.append(1) or forward(*a))
+    return calls
+
+
+@pytest.mark.parametrize("detach", list(DETACH_OPTIONS))
+def test_fused_matches_autograd(mt10_embeddings, monkeypatch, detach):
+    """The fused function against the encoder's autograd ops: output, parameter and state grads."""
+    calls = _count_fused_calls(monkeypatch)
+    enc = _random_encoder(mt10_embeddings, 5, **DETACH_OPTIONS[detach])
+    obs = torch.randn(4 * T, OBS, dtype=torch.float64, requires_grad=True)
+    task_id = grouped_task_ids(4 * T, T)
+    weights = torch.linspace(0.5, 1.5, enc.out_features, dtype=torch.float64)
+    results = {}
+    for fused in (True, False):
+        enc.fused = fused
+        with task_grouped():
+            out = enc(obs, task_id)
+        inputs = [obs, *enc.parameters()]
+        grads = torch.autograd.grad((out.pow(2) * weights).sum(), inputs, allow_unused=True)
+        results[fused] = out, grads
+    assert len(calls) == 1
+    torch.testing.assert_close(results[True][0], results[False][0])
+    names = ["observation"] + [n for n, _ in enc.named_parameters()]
+    for name, got, want in zip(names, results[True][1], results[False][1], strict=True):
+        if want is None:  # cut off by the detach: none or zero from the fused function
+            assert got is None or not got.any(), name
+        else:
+            torch.testing.assert_close(got, want, msg=name)
+
+
+@pytest.mark.parametrize("detach", ["none", "state"])
+def test_fused_matches_autograd_under_vmap(mt10_embeddings, monkeypatch, detach):
+    """SACLoss's twin critics: stacked parameters under vmap, values and their gradients."""
+    calls = _count_fused_calls(monkeypatch)
+    encs = [_random_encoder(mt10_embeddings, s, **DETACH_OPTIONS[detach]) for s in (6, 7)]
+    params, buffers = stack_module_state(encs)
+    obs = torch.randn(T, 3, OBS, dtype=torch.float64)  # a (T, P) batch shape
+    task_id = grouped_task_ids(3 * T, T).view(T, 3)
+
+    def call(p, b):
+        return functional_call(encs[0], (p, b), (obs, task_id))
+
+    results = {}
+    for fused in (True, False):
+        encs[0].fused = fused
+        with task_grouped():
+            out = torch.vmap(call)(params, buffers)
+        grads = torch.autograd.grad(out.pow(2).sum(), list(params.values()), allow_unused=True)
+        results[fused] = out, grads
+    assert len(calls) == 1  # one batched call for both members
+    torch.testing.assert_close(results[True][0], results[False][0])
+    for name, got, want in zip(params, results[True][1], results[False][1], strict=True):
+        if want is None:
+            assert got is None or not got.any(), name
+        else:
+            torch.testing.assert_close(got, want, msg=name)
+
+
+def test_fused_under_torch_func_grad(mt10_embeddings):
+    enc = _random_encoder(mt10_embeddings, 8)
+    obs = torch.randn(2 * T, OBS, dtype=torch.float64)
+    task_id = grouped_task_ids(2 * T, T)
+    params = {name: p.detach() for name, p in enc.named_parameters()}
+
+    def loss(p):
+        with task_grouped():
+            return functional_call(enc, p, (obs, task_id)).square().sum()
+
+    grads = {}
+    for fused in (True, False):
+        enc.fused = fused
+        grads[fused] = torch.func.grad(loss)(params)
+    for name in params:
+        torch.testing.assert_close(grads[True][name], grads[False][name], msg=name)
+
+
+def test_fused_without_grad_runs_directly(mt10_embeddings, monkeypatch):
+    from ptsl_torchrl.modules import care_fused
+
+    applied = []
+    apply = care_fused._FusedGroupedCARE.apply
+    monkeypatch.setattr(
+        care_fused._FusedGroupedCARE, "apply", lambda *a: applied.append(1) or apply(*a)
+    )
+    enc = _random_encoder(mt10_embeddings, 9)
+    obs, task_id = torch.randn(2 * T, OBS, dtype=torch.float64), grouped_task_ids(2 * T, T)
+    outputs = {}
+    for fused in (True, False):
+        enc.fused = fused
+        with torch.no_grad(), task_grouped():
+            outputs[fused] = enc(obs, task_id)
+    torch.testing.assert_close(outputs[True], outputs[False])
+    assert not outputs[True].requires_grad and applied == []
+
+
+def test_fused_leaves_other_attention_networks_to_autograd(mt10_embeddings, monkeypatch):
+    # The function knows Linear/ReLU stacks only: anything else keeps the autograd path.
+    calls = _count_fused_calls(monkeypatch)
+    enc = _encoder(mt10_embeddings)
+    enc.attention = torch.nn.Sequential(torch.nn.Linear(50, 4), torch.nn.Tanh())
+    obs, task_id = torch.randn(2 * T, OBS), grouped_task_ids(2 * T, T)
+    with task_grouped():
+        out = enc(obs, task_id)
+    enc.task_dispatch = "gather"
+    torch.testing.assert_close(out, enc(obs, task_id))
+    assert calls == []

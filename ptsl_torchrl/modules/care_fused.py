@@ -1,0 +1,320 @@
+"""CARE's encoder on a task-grouped batch as one autograd function with a hand-written backward.
+
+:class:`~ptsl_torchrl.modules.care.CAREEncoder` computes, for the ``P`` rows of each task ``t``
+(task-major, equal counts),
+
+    z_t = MLP_z(ReLU(l_t)),   w_t = softmax(MLP_w(z_t)),
+    e = Σ_k w_tk ReLU(s W^in_k + b^in_k) W^out_k + Σ_k w_tk b^out_k
+      = ReLU(s [w_t1 W^in_1, ..., w_tK W^in_K] + [w_t1 b^in_1, ...]) [W^out_1; ...; W^out_K] + ...
+
+(softmax weights are positive, so they move inside the ReLU), and outputs ``[e ; z_t]``.
+
+Written with autograd ops that is about forty small operations per call, a third of them on
+the ``T`` table rows, each recording a graph node, and under ``torch.vmap`` (SACLoss's twin
+critics) each also going through a batching rule. Here the forward runs the same kernels with
+no graph, the ReLUs in place and the output written in place of a concatenation; the backward
+computes only the gradients asked for (the actor loss runs the critics with detached
+parameters, so their encoder records nothing at all). Values and gradients match the autograd
+path to float tolerance, for every detach option (tested).
+
+Shapes: a plain call works on the stored shapes. Under ``torch.vmap`` the rule moves the vmapped
+axis of every tensor to the front, as an ensemble axis, and runs the same code with batched
+matmuls over the stacked weights (``*lead`` below is ``()`` or ``(E,)``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+__all__ = ["CARELayout", "fused_grouped_care"]
+
+#: One linear layer of a task-row MLP: indices of its weight ``(out, in)`` and bias in the flat
+#: parameter tuple, and whether a ReLU follows it.
+Linear = tuple[int, int, bool]
+
+
+class CARELayout(NamedTuple):
+    """Where the encoder's tensors are in the flat tuple, and what it detaches."""
+
+    embeddings: int  # (T, E), frozen
+    input_relu: bool  # ReLU on the embeddings before the first linear
+    task_chain: tuple[Linear, ...]  # ReLU(l) -> z
+    attention_chain: tuple[Linear, ...]  # z -> attention logits
+    expert_in: tuple[int, int]  # (K, obs, h), (K, h)
+    expert_out: tuple[int, int]  # (K, h, f), (K, f)
+    num_tasks: int
+    detach_task_encoding: bool
+    detach_task_encoding_in_attention: bool
+    detach_state_encoding: bool
+
+
+def _linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """``x W^T + b`` with the bias inside the GEMM, on the stored shapes or an ensemble axis."""
+    if x.dim() == 2:
+        return torch.addmm(bias, x, weight.mT)
+    return torch.baddbmm(bias.unsqueeze(-2), x, weight.mT)
+
+
+def _chain_forward(
+    x: Tensor, chain: tuple[Linear, ...], params: list[Tensor], inputs: list[Tensor]
+) -> Tensor:
+    """Run a small MLP on the table rows; ``inputs`` receives each linear's input."""
+    for w, b, relu in chain:
+        inputs.append(x)
+        x = _linear(x, params[w], params[b])
+        if relu:
+            x = x.relu_()
+    return x
+
+
+def _chain_backward(
+    grad: Tensor,
+    chain: tuple[Linear, ...],
+    params: list[Tensor],
+    inputs: list[Tensor],
+    output: Tensor,
+    grads: list[Tensor | None],
+    need_input_grad: bool,
+) -> Tensor | None:
+    """Backward of :func:`_chain_forward`: fills ``grads``, returns the input's gradient."""
+    for i in range(len(chain) - 1, -1, -1):
+        w, b, relu = chain[i]
+        if relu:
+            # Mask by this layer's ReLU output: the next layer's input, or the chain's output.
+            after = inputs[i + 1] if i + 1 < len(chain) else output
+            grad = torch.ops.aten.threshold_backward(grad, after, 0)
+        x = inputs[i]
+        grads[w] = torch.matmul(grad.mT, x)
+        grads[b] = grad.sum(-2)
+        if i > 0 or need_input_grad:
+            grad = torch.matmul(grad, params[w])
+    return grad if need_input_grad else None
+
+
+def _task_rows(
+    params: list[Tensor], layout: CARELayout, saved: dict[str, Any]
+) -> tuple[Tensor, Tensor]:
+    """Task encodings ``z`` ``(*lead, T, d)`` and attention weights ``w`` ``(*lead, T, K)``."""
+    emb = params[layout.embeddings]
+    x = emb.relu() if layout.input_relu else emb
+    saved["task_inputs"] = task_inputs = []
+    z = _chain_forward(x, layout.task_chain, params, task_inputs)
+    saved["att_inputs"] = att_inputs = []
+    logits = _chain_forward(z, layout.attention_chain, params, att_inputs)
+    w = torch.softmax(logits, dim=-1)
+    saved["z"], saved["w"], saved["logits"] = z, w, logits
+    return z, w
+
+
+def _forward(obs: Tensor, params: list[Tensor], layout: CARELayout) -> tuple[Tensor, dict]:
+    """``[e ; z]`` ``(*lead, B, f + d)`` and what the backward needs."""
+    saved: dict[str, Any] = {}
+    z, w = _task_rows(params, layout, saved)
+    w_in, b_in = (params[i] for i in layout.expert_in)
+    w_out, b_out = (params[i] for i in layout.expert_out)
+    *lead, batch, obs_dim = obs.shape
+    num_tasks = layout.num_tasks
+    per_task = batch // num_tasks
+    k, h, f = w_out.shape[-3:]
+    d = z.shape[-1]
+    # Each task's first expert layer, scaled by its attention weights, with the bias as an
+    # extra input row (against a column of ones in the state: the GEMM adds it, with no
+    # broadcast pass over the (B, K h) output, and the backward's GEMM gives its gradient).
+    w_aug = torch.cat([w_in.movedim(-3, -2), b_in.unsqueeze(-3)], dim=-3)  # (*lead, obs+1, K, h)
+    w_in_t = (w_aug.unsqueeze(-4) * w[..., :, None, :, None]).flatten(-2)  # (*lead, T, obs+1, K h)
+    obs_aug = obs.new_empty(*lead, batch, obs_dim + 1)
+    obs_aug[..., :obs_dim] = obs
+    obs_aug[..., obs_dim] = 1
+    hw = torch.bmm(
+        obs_aug.view(-1, per_task, obs_dim + 1), w_in_t.view(-1, obs_dim + 1, k * h)
+    ).relu_()  # (lead T, P, K h) = [w_k ReLU(s W_k + b_k)]_k
+    hw = hw.view(*lead, batch, k * h)
+    e = torch.matmul(hw, w_out.flatten(-3, -2))  # (*lead, B, f)
+    e_bias = torch.matmul(w, b_out)  # (*lead, T, f): the mixed output bias, per task
+    out = obs.new_empty(*lead, num_tasks, per_task, f + d)
+    # The bias add and z's broadcast over each task's block write the output directly.
+    torch.add(e.view(*lead, num_tasks, per_task, f), e_bias.unsqueeze(-2), out=out[..., :f])
+    out[..., f:] = z.unsqueeze(-2)
+    saved["hw"], saved["obs_aug"], saved["w_aug"] = hw, obs_aug, w_aug
+    return out.view(*lead, batch, f + d), saved
+
+
+def _backward(
+    grad_out: Tensor,
+    obs: Tensor,
+    params: list[Tensor],
+    saved: dict[str, Any],
+    layout: CARELayout,
+    needs_obs_grad: bool,
+    needs_param_grad: tuple[bool, ...],
+) -> tuple[Tensor | None, list[Tensor | None]]:
+    """Gradients of the observation and of every parameter asked for."""
+    grads: list[Tensor | None] = [None] * len(params)
+    w_out, b_out = (params[i] for i in layout.expert_out)
+    z, w, hw = saved["z"], saved["w"], saved["hw"]
+    *lead, batch, obs_dim = obs.shape
+    num_tasks = layout.num_tasks
+    per_task = batch // num_tasks
+    k, h, f = w_out.shape[-3:]
+    d = z.shape[-1]
+
+    def need(*indices: int) -> bool:
+        return any(needs_param_grad[i] for i in indices)
+
+    task_params = [i for w_, b_, _ in layout.task_chain for i in (w_, b_)]
+    att_params = [i for w_, b_, _ in layout.attention_chain for i in (w_, b_)]
+    z_trains = not layout.detach_task_encoding and need(*task_params)
+    # reshape, not view: the gradient may be a column slice (the critic's [x ; a] input).
+    grad_o = grad_out.reshape(*lead, num_tasks, per_task, f + d)
+    grad_z = grad_o[..., f:].sum(-2) if z_trains else None  # (*lead, T, d)
+    grad_obs = None
+    if not layout.detach_state_encoding:
+        grad_e = grad_o[..., :f]  # (*lead, T, P, f), a strided view
+        grad_e_rows = grad_e.reshape(*lead, batch, f)
+        if need(*layout.expert_out):
+            grads[layout.expert_out[0]] = torch.matmul(hw.mT, grad_e_rows).view(w_out.shape)
+        grad_e_bias = grad_e.sum(-2)  # (*lead, T, f)
+        grad_w = torch.matmul(grad_e_bias, b_out.mT)  # (*lead, T, K)
+        if need(layout.expert_out[1]):
+            grads[layout.expert_out[1]] = torch.matmul(w.mT, grad_e_bias)
+        att_trains = need(*att_params) or (
+            not layout.detach_task_encoding_in_attention and z_trains
+        )
+        if need(*layout.expert_in) or att_trains or needs_obs_grad:
+            grad_pre = torch.matmul(grad_e_rows, w_out.flatten(-3, -2).mT)  # (*lead, B, K h)
+            grad_pre = torch.ops.aten.threshold_backward.grad_input(
+                grad_pre, hw, 0, grad_input=grad_pre
+            ).view(-1, per_task, k * h)
+            obs_aug, w_aug = saved["obs_aug"], saved["w_aug"]
+            # Gradient of the scaled first layer and its bias row: (*lead, T, obs + 1, K, h).
+            grad_w_in_t = torch.bmm(obs_aug.view(-1, per_task, obs_dim + 1).mT, grad_pre).view(
+                *lead, num_tasks, obs_dim + 1, k, h
+            )
+            if needs_obs_grad:
+                w_in_t = w_aug[..., :obs_dim, :, :].unsqueeze(-4) * w[..., :, None, :, None]
+                w_in_t = w_in_t.flatten(-2).reshape(-1, obs_dim, k * h)
+                grad_obs = torch.bmm(grad_pre, w_in_t.mT).view(obs.shape)
+            if need(*layout.expert_in):
+                grad_w_aug = torch.einsum("...tokh,...tk->...okh", grad_w_in_t, w)
+                grads[layout.expert_in[0]] = grad_w_aug[..., :obs_dim, :, :].movedim(-2, -3)
+                grads[layout.expert_in[1]] = grad_w_aug[..., obs_dim, :, :]
+            if att_trains:
+                grad_w = grad_w + torch.einsum("...tokh,...okh->...tk", grad_w_in_t, w_aug)
+                # softmax backward
+                grad_logits = w * (grad_w - (grad_w * w).sum(-1, keepdim=True))
+                grad_za = _chain_backward(
+                    grad_logits,
+                    layout.attention_chain,
+                    params,
+                    saved["att_inputs"],
+                    saved["logits"],
+                    grads,
+                    need_input_grad=z_trains and not layout.detach_task_encoding_in_attention,
+                )
+                if grad_za is not None:
+                    grad_z = grad_za if grad_z is None else grad_z + grad_za
+    if z_trains and grad_z is not None:
+        _chain_backward(
+            grad_z,
+            layout.task_chain,
+            params,
+            saved["task_inputs"],
+            z,
+            grads,
+            need_input_grad=False,
+        )
+    grads = [g if needs_param_grad[i] else None for i, g in enumerate(grads)]
+    return grad_obs, grads
+
+
+class _Call:
+    """The layout and the intermediates' slot of one call (see ``ptsl_fused._Call``)."""
+
+    __slots__ = ("layout", "saved")
+
+    def __init__(self, layout: CARELayout) -> None:
+        self.layout = layout
+        self.saved: dict[str, Any] = {}
+
+
+class _FusedGroupedCARE(torch.autograd.Function):
+    """``(call, ensemble, obs, *params) -> [e ; z]``, as ``ptsl_fused`` does it."""
+
+    @staticmethod
+    def forward(call: _Call, ensemble: bool, obs: Tensor, *params: Tensor) -> Tensor:
+        out, call.saved = _forward(obs, list(params), call.layout)
+        return out
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Tensor) -> None:
+        call, _, obs, *params = inputs
+        ctx.call = call
+        ctx.save_for_backward(obs, *params)
+        # Not emptied: under torch.func.grad this runs twice per call (inner and grad level).
+        ctx.intermediates = call.saved
+        ctx.set_materialize_grads(False)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad_out: Tensor | None) -> tuple[Tensor | None, ...]:
+        obs, *params = ctx.saved_tensors
+        if grad_out is None:
+            return (None,) * (3 + len(params))
+        grad_obs, grads = _backward(
+            grad_out,
+            obs,
+            params,
+            ctx.intermediates,
+            ctx.call.layout,
+            ctx.needs_input_grad[2],
+            ctx.needs_input_grad[3:],
+        )
+        return (None, None, grad_obs, *grads)
+
+    @staticmethod
+    def vmap(
+        info: Any,
+        in_dims: tuple[int | None, ...],
+        call: _Call,
+        ensemble: bool,
+        obs: Tensor,
+        *params: Tensor,
+    ) -> tuple[Tensor, int]:
+        size = info.batch_size
+
+        def physical(t: Tensor, dim: int | None) -> Tensor:
+            t = t.expand(size, *t.shape) if dim is None else t.movedim(dim, 0)
+            return t.flatten(0, 1) if ensemble else t
+
+        xs = physical(obs, in_dims[2])
+        ps = [physical(p, dim) for p, dim in zip(params, in_dims[3:], strict=True)]
+        out = _FusedGroupedCARE.apply(call, True, xs, *ps)
+        if ensemble:
+            out = out.unflatten(0, (size, -1))
+        return out, 0
+
+
+def fused_grouped_care(obs: Tensor, params: list[Tensor], layout: CARELayout) -> Tensor:
+    """CARE's ``[e ; z]`` on a task-grouped batch with equal per-task counts.
+
+    Args:
+        obs: ``(B, obs_dim)``, rows task-major; ``B`` a multiple of ``layout.num_tasks``.
+        params: the encoder's tensors, the frozen embeddings included, as ``layout`` indexes.
+        layout: see :class:`CARELayout`.
+
+    Returns:
+        ``(B, feature_dim + task_encoding_dim)``.
+    """
+    no_graph = layout.detach_state_encoding and layout.detach_task_encoding
+    if no_graph or (
+        not torch.is_grad_enabled() and not torch._C._are_functorch_transforms_active()
+    ):
+        # Nothing to differentiate (acting, target values, or a fully detached output): the
+        # kernels run directly, without the function's bookkeeping.
+        with torch.no_grad():
+            return _forward(obs, params, layout)[0]
+    return _FusedGroupedCARE.apply(_Call(layout), False, obs, *params)
