@@ -230,6 +230,8 @@ FUSED_LAYOUTS = {
     "raw_state": {"in_dim": 5},  # no P^0_down: TS^0 reads the input
     "independent": {"shared_projection": False},
     "wide_output": {"in_dim": 5, "out_dim": 40, "shared_projection": False, "num_layers": 1},
+    "one_output": {"out_dim": 1},  # a critic
+    "one_output_independent": {"out_dim": 1, "shared_projection": False},
 }
 
 
@@ -297,8 +299,9 @@ def test_fused_computes_only_the_gradients_asked_for():
     torch.testing.assert_close(got[1], want[1])
 
 
+@pytest.mark.parametrize("out_dim", [3, 1])
 @pytest.mark.parametrize("batched_input", [False, True])
-def test_fused_under_vmap_matches_autograd(batched_input, monkeypatch):
+def test_fused_under_vmap_matches_autograd(batched_input, out_dim, monkeypatch):
     # SACLoss's twin critics: stacked parameters, shared (or per-critic) input.
     from ptsl_torchrl.modules import ptsl_fused
 
@@ -310,9 +313,9 @@ def test_fused_under_vmap_matches_autograd(batched_input, monkeypatch):
         return forward(x, *args)
 
     monkeypatch.setattr(ptsl_fused, "_forward", spy)
-    nets = [_net(seed=s).double() for s in range(2)]
+    nets = [_net(seed=s, out_dim=out_dim).double() for s in range(2)]
     params, buffers = stack_module_state(nets)
-    base = _net().double()
+    base = _net(out_dim=out_dim).double()
     task_id = grouped_task_ids(2 * T, T)
     shape = (2, 2 * T, DIMS["in_dim"]) if batched_input else (2 * T, DIMS["in_dim"])
     x = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
