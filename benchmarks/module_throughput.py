@@ -8,7 +8,8 @@ networks on ``(observation, action, task_id)``, summed and back-propagated, at t
 ``--autograd-ptsl`` on grouped ids without the backbone's fused function (``autograd``), and
 CARE architectures with ``--autograd-care`` without the encoder's fused function (``ag-care``).
 
-Rounds interleave all configurations so that machine noise hits them alike; the best round of
+Rounds interleave all configurations (every other round in reverse order) so that machine
+noise hits them alike and none always runs after the same neighbour; the best round of
 each is reported (the least disturbed by other load), with the median beside it. Ratios (of
 best rounds) are to MT-SAC at the same parameter budget (``mtsac_matched``, ≈1.87 M, like
 CARE, CARE+PTSL and PTSL-only) and to the paper's MT-SAC (``mtsac``, 1.64 M), on the same
@@ -169,8 +170,10 @@ def main() -> None:
 
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     times: dict[tuple[str, str, str], list[float]] = {key: [] for key in configs}
-    for _ in range(args.rounds):
-        for key, step in configs.items():
+    for round_ in range(args.rounds):
+        # Every other round runs backwards: no configuration always follows the same one.
+        order = list(configs.items())
+        for key, step in order if round_ % 2 == 0 else order[::-1]:
             start = clock()
             for _ in range(args.iters):
                 step()

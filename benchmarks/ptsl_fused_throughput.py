@@ -98,8 +98,10 @@ def main() -> None:
             step()
             step()
         times: dict[bool, list[float]] = {True: [], False: []}
-        for _ in range(args.rounds):
-            for fused, step in steps.items():
+        for round_ in range(args.rounds):
+            # Alternate which variant goes first.
+            order = list(steps.items())
+            for fused, step in order if round_ % 2 == 0 else order[::-1]:
                 start = clock()
                 for _ in range(args.iters):
                     step()

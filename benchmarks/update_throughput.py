@@ -10,7 +10,8 @@ median and the fastest ms/update over the timing rounds, eager and, with ``--com
 ``torch.compile``-d, and two ratios on the same benchmark: to MT-SAC at the same parameter
 budget (``mtsac_matched``, widened to the ≈1.87 M parameters of CARE, CARE+PTSL and PTSL-only)
 and to the paper's MT-SAC (``mtsac``, 1.70 M with the v3 state). The presets are timed interleaved,
-in several rounds, so that a shared, noisy machine slows them all alike; the ratios use the
+in several rounds (every other one in reverse order), so that a shared, noisy machine slows them
+all alike and no preset always runs after the same neighbour; the ratios use the
 fastest round by default, or the median of the per-round ratios (``--stat paired``, the
 steadier of the two when the load comes in bursts). The last line is the headline::
 
@@ -370,8 +371,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             cases.append(case)
 
-    for _ in range(args.rounds):
-        for case in cases:
+    for round_ in range(args.rounds):
+        # Every other round runs backwards, so that no case always follows the same neighbour
+        # (which leaves the caches and the allocator in its own state) or sits at one end.
+        for case in cases if round_ % 2 == 0 else cases[::-1]:
             case.times_ms.append(time_block(case, args.iters, device, clock))
     profiles = {id(case): profile_update(case) for case in cases} if args.profile else {}
 
