@@ -254,12 +254,23 @@ class CAREEncoder(nn.Module):
         The function knows ``Linear``/``ReLU`` stacks only: a task encoder or attention network
         replaced by something else keeps the autograd path.
         """
-        # Cached, keyed by the submodules themselves: one replaced later is seen.
-        key = tuple(map(id, self.modules()))
+        # Cached, keyed by the submodules themselves (one replaced later is seen) and the
+        # detach flags (public attributes).
+        te = self.task_encoder
+        key = tuple(
+            id(m)
+            for seq in (te.projection, te.mlp, self.attention)
+            for m in (seq, *seq._modules.values())
+        )
+        flags = (
+            self.detach_task_encoding,
+            self.detach_task_encoding_in_attention,
+            self.detach_state_encoding,
+        )
+        key = (*flags, id(te), id(self.expert_in), id(self.expert_out), *key)
         if self._layout_key == key:
             return self._layout
         self._layout, self._slots, self._layout_key = None, None, key
-        te = self.task_encoder
         names = ["task_encoder.embeddings"]
 
         def chain(prefix: str, seq: nn.Module) -> tuple[bool, list] | None:
@@ -290,10 +301,11 @@ class CAREEncoder(nn.Module):
             return None  # the projection must end in a ReLU for the two stacks to chain
         names += ["expert_in.weight", "expert_in.bias", "expert_out.weight", "expert_out.bias"]
         n = len(names)
+        layout_task = (*projection[1], *mlp[1])
         layout = CARELayout(
             embeddings=0,
             input_relu=projection[0],
-            task_chain=(*projection[1], *mlp[1]),
+            task_chain=layout_task,
             attention_chain=tuple(attention[1]),
             expert_in=(n - 4, n - 3),
             expert_out=(n - 2, n - 1),
@@ -301,6 +313,8 @@ class CAREEncoder(nn.Module):
             detach_task_encoding=self.detach_task_encoding,
             detach_task_encoding_in_attention=self.detach_task_encoding_in_attention,
             detach_state_encoding=self.detach_state_encoding,
+            task_params=tuple(i for w, b, _ in layout_task for i in (w, b)),
+            attention_params=tuple(i for w, b, _ in attention[1] for i in (w, b)),
         )
         self._layout = (layout, names)
         return self._layout
@@ -331,11 +345,6 @@ class CAREEncoder(nn.Module):
             fused = self._fused_layout()
             if fused is not None:
                 layout, names = fused
-                layout = layout._replace(
-                    detach_task_encoding=self.detach_task_encoding,
-                    detach_task_encoding_in_attention=self.detach_task_encoding_in_attention,
-                    detach_state_encoding=self.detach_state_encoding,
-                )
                 obs = observation.reshape(-1, self.obs_dim)
                 out = fused_grouped_care(obs, self._fused_params(names), layout)
                 return out.view(*task_id.shape, f + d)

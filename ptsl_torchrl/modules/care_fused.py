@@ -50,6 +50,8 @@ class CARELayout(NamedTuple):
     detach_task_encoding: bool
     detach_task_encoding_in_attention: bool
     detach_state_encoding: bool
+    task_params: tuple[int, ...]  # the task chain's tensors
+    attention_params: tuple[int, ...]  # the attention chain's tensors
 
 
 def _linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
@@ -165,9 +167,7 @@ def _backward(
     def need(*indices: int) -> bool:
         return any(needs_param_grad[i] for i in indices)
 
-    task_params = [i for w_, b_, _ in layout.task_chain for i in (w_, b_)]
-    att_params = [i for w_, b_, _ in layout.attention_chain for i in (w_, b_)]
-    z_trains = not layout.detach_task_encoding and need(*task_params)
+    z_trains = not layout.detach_task_encoding and need(*layout.task_params)
     # reshape, not view: the gradient may be a column slice (the critic's [x ; a] input).
     grad_o = grad_out.reshape(*lead, num_tasks, per_task, f + d)
     grad_z = grad_o[..., f:].sum(-2) if z_trains else None  # (*lead, T, d)
@@ -181,7 +181,7 @@ def _backward(
         grad_w = torch.matmul(grad_e_bias, b_out.mT)  # (*lead, T, K)
         if need(layout.expert_out[1]):
             grads[layout.expert_out[1]] = torch.matmul(w.mT, grad_e_bias)
-        att_trains = need(*att_params) or (
+        att_trains = need(*layout.attention_params) or (
             not layout.detach_task_encoding_in_attention and z_trains
         )
         if need(*layout.expert_in) or att_trains or needs_obs_grad:
@@ -199,11 +199,11 @@ def _backward(
                 w_in_t = w_in_t.flatten(-2).reshape(-1, obs_dim, k * h)
                 grad_obs = torch.bmm(grad_pre, w_in_t.mT).view(obs.shape)
             if need(*layout.expert_in):
-                grad_w_aug = torch.einsum("...tokh,...tk->...okh", grad_w_in_t, w)
+                grad_w_aug = (grad_w_in_t * w[..., :, None, :, None]).sum(-4)  # (*lead, o+1, K, h)
                 grads[layout.expert_in[0]] = grad_w_aug[..., :obs_dim, :, :].movedim(-2, -3)
                 grads[layout.expert_in[1]] = grad_w_aug[..., obs_dim, :, :]
             if att_trains:
-                grad_w = grad_w + torch.einsum("...tokh,...okh->...tk", grad_w_in_t, w_aug)
+                grad_w = grad_w + (grad_w_in_t * w_aug.unsqueeze(-4)).sum((-3, -1))
                 # softmax backward
                 grad_logits = w * (grad_w - (grad_w * w).sum(-1, keepdim=True))
                 grad_za = _chain_backward(
