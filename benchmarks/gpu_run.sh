@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # GPU check, sized to finish within 10 minutes on a one-GPU machine:
 #   1. install the package (offline from a wheel folder when the machine has no network);
-#   2. time one full SAC update per architecture, eager (fused PTSL and its plain autograd ops)
-#      and torch.compile'd;
+#   2. time one full SAC update per architecture, eager (fused PTSL and CARE, and their plain
+#      autograd ops) and torch.compile'd;
 #   3. train CARE+PTSL on MT10 (paper protocol) for as many steps as fit in TRAIN_SECONDS;
 #   4. write the logs and the results report (curve PNG, markdown, JSON) under $OUT.
 #
@@ -26,7 +26,7 @@ DEVICE=${DEVICE:-cuda}
 TRAIN_SECONDS=${TRAIN_SECONDS:-300}
 ENV_STRATEGY=${ENV_STRATEGY:-async}
 COMPILE=${COMPILE:-true}
-BENCH_ARGS=${BENCH_ARGS:---quick --autograd-ptsl --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
+BENCH_ARGS=${BENCH_ARGS:---quick --autograd-ptsl --autograd-care --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
 PY=${PY:-python3}
 mkdir -p "$OUT"
 start=$(date +%s)
