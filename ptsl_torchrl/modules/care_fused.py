@@ -310,11 +310,15 @@ def fused_grouped_care(obs: Tensor, params: list[Tensor], layout: CARELayout) ->
         ``(B, feature_dim + task_encoding_dim)``.
     """
     no_graph = layout.detach_state_encoding and layout.detach_task_encoding
-    if no_graph or (
-        not torch.is_grad_enabled() and not torch._C._are_functorch_transforms_active()
-    ):
+    transformed = torch._C._are_functorch_transforms_active()
+    if (no_graph or not torch.is_grad_enabled()) and not transformed:
         # Nothing to differentiate (acting, target values, or a fully detached output): the
         # kernels run directly, without the function's bookkeeping.
         with torch.no_grad():
             return _forward(obs, params, layout)[0]
+    if no_graph:
+        # Under vmap the function's rule is still what batches the ensemble (the kernels write
+        # into fresh buffers, which a batched tensor cannot be copied into).
+        with torch.no_grad():
+            return _FusedGroupedCARE.apply(_Call(layout), False, obs, *params)
     return _FusedGroupedCARE.apply(_Call(layout), False, obs, *params)

@@ -269,6 +269,7 @@ DETACH_OPTIONS = {
     "attention": {"detach_task_encoding_in_attention": True},
     "task": {"detach_task_encoding": True},
     "state": {"detach_state_encoding": True},
+    "both": {"detach_task_encoding": True, "detach_state_encoding": True},  # the authors' actor
 }
 
 
@@ -304,10 +305,15 @@ def test_fused_matches_autograd(mt10_embeddings, monkeypatch, detach):
         with task_grouped():
             out = enc(obs, task_id)
         inputs = [obs, *enc.parameters()]
-        grads = torch.autograd.grad((out.pow(2) * weights).sum(), inputs, allow_unused=True)
+        if out.requires_grad:
+            loss = (out.pow(2) * weights).sum()
+            grads = torch.autograd.grad(loss, inputs, allow_unused=True)
+        else:  # fully detached: nothing reaches the inputs, on either path
+            grads = (None,) * len(inputs)
         results[fused] = out, grads
     assert len(calls) == 1
     torch.testing.assert_close(results[True][0], results[False][0])
+    assert results[True][0].requires_grad == results[False][0].requires_grad
     names = ["observation"] + [n for n, _ in enc.named_parameters()]
     for name, got, want in zip(names, results[True][1], results[False][1], strict=True):
         if want is None:  # cut off by the detach: none or zero from the fused function
@@ -316,7 +322,7 @@ def test_fused_matches_autograd(mt10_embeddings, monkeypatch, detach):
             torch.testing.assert_close(got, want, msg=name)
 
 
-@pytest.mark.parametrize("detach", ["none", "state"])
+@pytest.mark.parametrize("detach", ["none", "state", "both"])
 def test_fused_matches_autograd_under_vmap(mt10_embeddings, monkeypatch, detach):
     """SACLoss's twin critics: stacked parameters under vmap, values and their gradients."""
     calls = _count_fused_calls(monkeypatch)
@@ -333,10 +339,15 @@ def test_fused_matches_autograd_under_vmap(mt10_embeddings, monkeypatch, detach)
         encs[0].fused = fused
         with task_grouped():
             out = torch.vmap(call)(params, buffers)
-        grads = torch.autograd.grad(out.pow(2).sum(), list(params.values()), allow_unused=True)
+        if out.requires_grad:
+            leaves = list(params.values())
+            grads = torch.autograd.grad(out.pow(2).sum(), leaves, allow_unused=True)
+        else:  # fully detached: nothing reaches the parameters, on either path
+            grads = (None,) * len(params)
         results[fused] = out, grads
     assert len(calls) == 1  # one batched call for both members
     torch.testing.assert_close(results[True][0], results[False][0])
+    assert results[True][0].requires_grad == results[False][0].requires_grad
     for name, got, want in zip(params, results[True][1], results[False][1], strict=True):
         if want is None:
             assert got is None or not got.any(), name
