@@ -24,11 +24,13 @@ matmuls over the stacked weights (``*lead`` below is ``()`` or ``(E,)``).
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
-from torch.autograd.function import once_differentiable
+
+from ptsl_torchrl.modules.fused_function import FusedFunction
 
 __all__ = ["CARELayout", "fused_grouped_care"]
 
@@ -231,71 +233,16 @@ def _backward(
     return grad_obs, grads
 
 
-class _Call:
-    """The layout and the intermediates' slot of one call (see ``ptsl_fused._Call``)."""
-
-    __slots__ = ("layout", "saved")
-
-    def __init__(self, layout: CARELayout) -> None:
-        self.layout = layout
-        self.saved: dict[str, Any] = {}
-
-
-class _FusedGroupedCARE(torch.autograd.Function):
-    """``(call, ensemble, obs, *params) -> [e ; z]``, as ``ptsl_fused`` does it."""
+class _FusedGroupedCARE(FusedFunction):
+    """The CARE encoder as a :class:`~ptsl_torchrl.modules.fused_function.FusedFunction`."""
 
     @staticmethod
-    def forward(call: _Call, ensemble: bool, obs: Tensor, *params: Tensor) -> Tensor:
-        out, call.saved = _forward(obs, list(params), call.layout)
-        return out
+    def run(obs: Tensor, params: list[Tensor], layout: CARELayout) -> tuple[Tensor, dict]:
+        return _forward(obs, params, layout)
 
     @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Tensor) -> None:
-        call, _, obs, *params = inputs
-        ctx.call = call
-        ctx.save_for_backward(obs, *params)
-        # Not emptied: under torch.func.grad this runs twice per call (inner and grad level).
-        ctx.intermediates = call.saved
-        ctx.set_materialize_grads(False)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx: Any, grad_out: Tensor | None) -> tuple[Tensor | None, ...]:
-        obs, *params = ctx.saved_tensors
-        if grad_out is None:
-            return (None,) * (3 + len(params))
-        grad_obs, grads = _backward(
-            grad_out,
-            obs,
-            params,
-            ctx.intermediates,
-            ctx.call.layout,
-            ctx.needs_input_grad[2],
-            ctx.needs_input_grad[3:],
-        )
-        return (None, None, grad_obs, *grads)
-
-    @staticmethod
-    def vmap(
-        info: Any,
-        in_dims: tuple[int | None, ...],
-        call: _Call,
-        ensemble: bool,
-        obs: Tensor,
-        *params: Tensor,
-    ) -> tuple[Tensor, int]:
-        size = info.batch_size
-
-        def physical(t: Tensor, dim: int | None) -> Tensor:
-            t = t.expand(size, *t.shape) if dim is None else t.movedim(dim, 0)
-            return t.flatten(0, 1) if ensemble else t
-
-        xs = physical(obs, in_dims[2])
-        ps = [physical(p, dim) for p, dim in zip(params, in_dims[3:], strict=True)]
-        out = _FusedGroupedCARE.apply(call, True, xs, *ps)
-        if ensemble:
-            out = out.unflatten(0, (size, -1))
-        return out, 0
+    def grad(*args: Any) -> tuple[Tensor | None, list[Tensor | None]]:
+        return _backward(*args)
 
 
 def fused_grouped_care(obs: Tensor, params: list[Tensor], layout: CARELayout) -> Tensor:
@@ -316,9 +263,8 @@ def fused_grouped_care(obs: Tensor, params: list[Tensor], layout: CARELayout) ->
         # kernels run directly, without the function's bookkeeping.
         with torch.no_grad():
             return _forward(obs, params, layout)[0]
-    if no_graph:
-        # Under vmap the function's rule is still what batches the ensemble (the kernels write
-        # into fresh buffers, which a batched tensor cannot be copied into).
-        with torch.no_grad():
-            return _FusedGroupedCARE.apply(_Call(layout), False, obs, *params)
-    return _FusedGroupedCARE.apply(_Call(layout), False, obs, *params)
+    # A fully detached output under vmap still goes through the function: its rule is what
+    # batches the ensemble (the kernels write into fresh buffers, which a batched tensor cannot
+    # be copied into).
+    with torch.no_grad() if no_graph else contextlib.nullcontext():
+        return _FusedGroupedCARE.call(obs, params, layout)

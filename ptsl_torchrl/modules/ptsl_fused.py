@@ -35,7 +35,8 @@ from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
-from torch.autograd.function import once_differentiable
+
+from ptsl_torchrl.modules.fused_function import FusedFunction
 
 __all__ = ["LayerSlots", "fused_grouped_ptsl"]
 
@@ -253,90 +254,18 @@ def _backward(
     return (grad if needs_input_grad else None), grads
 
 
-class _Call:
-    """One call's static arguments, and the slot that hands the forward's intermediates over.
-
-    ``torch.vmap`` and ``autograd.Function`` walk every argument with pytree at each call: a
-    layout passed as nested named tuples is a few hundred leaves to visit, this object is one.
-    ``setup_context`` sees only inputs and outputs, so the forward leaves the tensors the
-    backward needs in ``saved`` (returning them as extra outputs would make vmap wrap and
-    unwrap each of them).
-    """
-
-    __slots__ = ("layout", "num_tasks", "saved")
-
-    def __init__(self, layout: Layout, num_tasks: int) -> None:
-        self.layout = layout
-        self.num_tasks = num_tasks
-        self.saved: list[Tensor] = []
-
-
-class _FusedGroupedPTSL(torch.autograd.Function):
-    """``(call, ensemble, x, *params) -> out``.
-
-    ``ensemble=False``: the stored shapes; ``True``: every tensor has a leading ensemble axis
-    (only the ``vmap`` rule passes ``True``; nested vmaps fold into one axis). ``call`` is a
-    fresh :class:`_Call`: ``setup_context`` moves the forward's intermediates onto ``ctx``
-    (neither inputs nor outputs, so they are kept as attributes, not through
-    ``save_for_backward``; they live as long as the graph, so a ``retain_graph`` backward can
-    run again).
-    """
+class _FusedGroupedPTSL(FusedFunction):
+    """The PTSL stack as a :class:`~ptsl_torchrl.modules.fused_function.FusedFunction`."""
 
     @staticmethod
-    def forward(call: _Call, ensemble: bool, x: Tensor, *params: Tensor) -> Tensor:
-        out, call.saved = _forward(x, list(params), call.layout, call.num_tasks)
-        return out
+    def run(
+        x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int
+    ) -> tuple[Tensor, list[Tensor]]:
+        return _forward(x, params, layout, num_tasks)
 
     @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Tensor) -> None:
-        call, _, x, *params = inputs
-        ctx.call = call
-        ctx.save_for_backward(x, *params)
-        # Not emptied: under torch.func.grad this runs twice per call (inner and grad level).
-        ctx.intermediates = call.saved
-        ctx.set_materialize_grads(False)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx: Any, grad_out: Tensor | None) -> tuple[Tensor | None, ...]:
-        x, *params = ctx.saved_tensors
-        if grad_out is None:
-            return (None,) * (3 + len(params))
-        grad_x, grads = _backward(
-            grad_out,
-            x,
-            params,
-            ctx.intermediates,
-            ctx.call.layout,
-            ctx.call.num_tasks,
-            ctx.needs_input_grad[2],
-            ctx.needs_input_grad[3:],
-        )
-        return (None, None, grad_x, *grads)
-
-    @staticmethod
-    def vmap(
-        info: Any,
-        in_dims: tuple[int | None, ...],
-        call: _Call,
-        ensemble: bool,
-        x: Tensor,
-        *params: Tensor,
-    ) -> tuple[Tensor, int]:
-        # The vmapped axis becomes (part of) the ensemble axis: the same batched kernels run
-        # on the stacked weights instead of one call per ensemble member.
-        size = info.batch_size
-
-        def physical(t: Tensor, dim: int | None) -> Tensor:
-            t = t.expand(size, *t.shape) if dim is None else t.movedim(dim, 0)
-            return t.flatten(0, 1) if ensemble else t
-
-        xs = physical(x, in_dims[2])
-        ps = [physical(p, d) for p, d in zip(params, in_dims[3:], strict=True)]
-        out = _FusedGroupedPTSL.apply(call, True, xs, *ps)
-        if ensemble:
-            out = out.unflatten(0, (size, -1))
-        return out, 0
+    def grad(*args: Any) -> tuple[Tensor | None, list[Tensor | None]]:
+        return _backward(*args)
 
 
 def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int) -> Tensor:
@@ -356,4 +285,4 @@ def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_task
         # autograd.Function's bookkeeping, which weighs most at acting batch sizes.
         # Under vmap the function's rule is still needed to batch the ensemble in one call.
         return _forward(x, params, layout, num_tasks)[0]
-    return _FusedGroupedPTSL.apply(_Call(layout, num_tasks), False, x, *params)
+    return _FusedGroupedPTSL.call(x, params, layout, num_tasks)
