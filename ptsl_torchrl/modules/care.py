@@ -189,8 +189,8 @@ class CAREEncoder(nn.Module):
         self.expert_out = BatchedLinear(num_experts, hidden_dim, feature_dim)
         self.attention = make_mlp(task_encoding_dim, hidden_dim, num_experts, 2)
         self.fused = True
-        self._layout: tuple[CARELayout, list[str]] | None = None
-        self._slots: list[tuple[nn.Module, str]] | None = None
+        # The fused function's layout and where its tensors live (module, attribute), cached.
+        self._layout: tuple[CARELayout, list[tuple[nn.Module, str]]] | None = None
         self._layout_key: tuple[int, ...] = ()
 
     @property
@@ -248,8 +248,8 @@ class CAREEncoder(nn.Module):
         # times faster on CPU than the accumulating index_put of ``table[task_id]``.
         return table.index_select(0, task_id.reshape(-1)).reshape(*task_id.shape, n)
 
-    def _fused_layout(self) -> tuple[CARELayout, list[str]] | None:
-        """The fused function's layout and the names of its tensors, or None if it can't run.
+    def _fused_layout(self) -> tuple[CARELayout, list[tuple[nn.Module, str]]] | None:
+        """The fused function's layout and its tensors' (module, attribute), or None.
 
         The function knows ``Linear``/``ReLU`` stacks only: a task encoder or attention network
         replaced by something else keeps the autograd path.
@@ -270,7 +270,7 @@ class CAREEncoder(nn.Module):
         key = (*flags, id(te), id(self.expert_in), id(self.expert_out), *key)
         if self._layout_key == key:
             return self._layout
-        self._layout, self._slots, self._layout_key = None, None, key
+        self._layout, self._layout_key = None, key
         names = ["task_encoder.embeddings"]
 
         def chain(prefix: str, seq: nn.Module) -> tuple[bool, list] | None:
@@ -316,18 +316,12 @@ class CAREEncoder(nn.Module):
             task_params=tuple(i for w, b, _ in layout_task for i in (w, b)),
             attention_params=tuple(i for w, b, _ in attention[1] for i in (w, b)),
         )
-        self._layout = (layout, names)
+        slots = [
+            (self.get_submodule(mod), attr)
+            for mod, _, attr in (name.rpartition(".") for name in names)
+        ]
+        self._layout = (layout, slots)
         return self._layout
-
-    def _fused_params(self, names: list[str]) -> list[Tensor]:
-        # Looked up at call time, not cached: TorchRL swaps parameters in (to_module, vmap),
-        # as plain tensors, which get_parameter would refuse.
-        if self._slots is None:
-            self._slots = [
-                (self.get_submodule(mod), attr)
-                for mod, _, attr in (name.rpartition(".") for name in names)
-            ]
-        return [getattr(mod, attr) for mod, attr in self._slots]
 
     def forward(self, observation: Tensor, task_id: Tensor) -> Tensor:
         """Encode the state of each row with its task's mixture of experts.
@@ -344,9 +338,12 @@ class CAREEncoder(nn.Module):
         if grouped is not None and self.fused and not torch.compiler.is_compiling():
             fused = self._fused_layout()
             if fused is not None:
-                layout, names = fused
+                layout, slots = fused
+                # Read at call time, not cached: TorchRL swaps parameters in (to_module, vmap)
+                # as plain tensors, which get_parameter would refuse.
+                params = [getattr(mod, attr) for mod, attr in slots]
                 obs = observation.reshape(-1, self.obs_dim)
-                out = fused_grouped_care(obs, self._fused_params(names), layout)
+                out = fused_grouped_care(obs, params, layout)
                 return out.view(*task_id.shape, f + d)
         w_all, z_all = self._task_tables()
         out = self.expert_out
