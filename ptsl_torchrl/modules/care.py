@@ -323,6 +323,64 @@ class CAREEncoder(nn.Module):
         self._layout = (layout, slots)
         return self._layout
 
+    def _grouped_state_encoding(self, observation: Tensor, w_all: Tensor, per_task: int) -> Tensor:
+        """``e`` ``(T, P, f)`` of a task-major batch with ``P`` rows per task (autograd ops)."""
+        out = self.expert_out
+        # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k:
+        # the weighted sum over experts happens inside one (K h -> f) matmul, with no per-expert
+        # outputs to permute and reduce, and the bias term depends on the task only, so it is
+        # mixed on the T table rows.
+        e_bias_all = w_all @ out.bias  # (T, f)
+        # Each task's block of P rows is one matmul against its own weights, and the task rows
+        # broadcast over the block (no (B, K + f + d) row table, and each backward is a sum
+        # over the block, not a scatter of B rows). Softmax weights are positive, so
+        # w_k ReLU(s W_k + b_k) = ReLU(s w_k W_k + w_k b_k): the weights scale the T copies of
+        # the small first expert layer instead of the (B, K h) hidden activations, which saves
+        # that pass and two in the backward.
+        inp = self.expert_in
+        scale = w_all[:, None, :, None]  # (T, 1, K, 1)
+        w_in = (inp.weight.transpose(0, 1)[None] * scale).flatten(-2)  # (T, obs, K h)
+        b_in = (inp.bias[None, None] * scale).flatten(-2)  # (T, 1, K h)
+        obs = observation.reshape(self.num_tasks, per_task, self.obs_dim)
+        hw = torch.relu(torch.baddbmm(b_in, obs, w_in))  # (T, P, K h) = [w_k h_k]_k
+        return hw @ out.weight.flatten(0, 1) + e_bias_all[:, None]  # (T, P, f)
+
+    def forward_split(self, observation: Tensor, task_id: Tensor) -> tuple[Tensor, Tensor] | None:
+        """The state encoding and the task encodings apart, on the grouped path.
+
+        :meth:`forward` returns ``[e ; z_j]`` on every row; a consumer that is linear in ``z``
+        (:meth:`~ptsl_torchrl.modules.PTSLBackbone.forward_with_task_features`) can instead
+        take the ``T`` task encodings once.
+
+        Args:
+            observation: ``(*B, obs_dim)``.
+            task_id: ``(*B,)`` integer task ids.
+
+        Returns:
+            ``e`` ``(*B, feature_dim)`` and ``z`` ``(T, task_encoding_dim)``, with the detach
+            options applied, such that ``forward`` is ``cat([e, z[task_id]], -1)``; or ``None``
+            where the batch does not take the grouped path (see ``task_dispatch``).
+        """
+        grouped = self._grouped_size(task_id)
+        if grouped is None:
+            return None
+        fused = None
+        if self.fused and not torch.compiler.is_compiling():
+            fused = self._fused_layout()
+        if fused is not None:
+            layout, slots = fused
+            params = [getattr(mod, attr) for mod, attr in slots]
+            obs = observation.reshape(-1, self.obs_dim)
+            e, z = fused_grouped_care(obs, params, layout, split=True)
+        else:
+            w_all, z = self._task_tables()
+            e = self._grouped_state_encoding(observation, w_all, grouped[1])
+        if self.detach_state_encoding:
+            e = e.detach()
+        if self.detach_task_encoding:
+            z = z.detach()
+        return e.reshape(*task_id.shape, self.feature_dim), z
+
     def forward(self, observation: Tensor, task_id: Tensor) -> Tensor:
         """Encode the state of each row with its task's mixture of experts.
 
@@ -346,30 +404,16 @@ class CAREEncoder(nn.Module):
                 out = fused_grouped_care(obs, params, layout)
                 return out.view(*task_id.shape, f + d)
         w_all, z_all = self._task_tables()
-        out = self.expert_out
-        # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k:
-        # the weighted sum over experts happens inside one (K h -> f) matmul, with no per-expert
-        # outputs to permute and reduce, and the bias term depends on the task only, so it is
-        # mixed on the T table rows.
-        e_bias_all = w_all @ out.bias  # (T, f)
         if grouped is not None:
-            # Task-major with equal counts: each task's block of P rows is one matmul against
-            # its own weights, and the task rows broadcast over the block (no (B, K + f + d)
-            # row table, and each backward is a sum over the block, not a scatter of B rows).
-            # Softmax weights are positive, so w_k ReLU(s W_k + b_k) = ReLU(s w_k W_k + w_k b_k):
-            # the weights scale the T copies of the small first expert layer instead of the
-            # (B, K h) hidden activations, which saves that pass and two in the backward.
             num_tasks, per_task = grouped
-            inp = self.expert_in
-            scale = w_all[:, None, :, None]  # (T, 1, K, 1)
-            w_in = (inp.weight.transpose(0, 1)[None] * scale).flatten(-2)  # (T, obs, K h)
-            b_in = (inp.bias[None, None] * scale).flatten(-2)  # (T, 1, K h)
-            obs = observation.reshape(num_tasks, per_task, self.obs_dim)
-            hw = torch.relu(torch.baddbmm(b_in, obs, w_in))  # (T, P, K h) = [w_k h_k]_k
-            e = hw @ out.weight.flatten(0, 1) + e_bias_all[:, None]  # (T, P, f)
+            e = self._grouped_state_encoding(observation, w_all, per_task)  # (T, P, f)
             z = z_all[:, None].expand(num_tasks, per_task, d)
         else:
-            # One gather picks each row's weights, mixed bias and z.
+            # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k
+            # (see _grouped_state_encoding); one gather picks each row's weights, mixed bias
+            # and z.
+            out = self.expert_out
+            e_bias_all = w_all @ out.bias  # (T, f)
             table = torch.cat([w_all, e_bias_all, z_all], dim=-1)  # (T, K + f + d)
             w, e_bias, z = self._rows(table, task_id).split([k, f, d], dim=-1)
             h = torch.relu(self.expert_in.forward_shared(observation))  # (*B, K, h)

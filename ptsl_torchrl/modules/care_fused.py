@@ -114,8 +114,11 @@ def _task_rows(
     return z, w
 
 
-def _forward(obs: Tensor, params: list[Tensor], layout: CARELayout) -> tuple[Tensor, dict]:
-    """``[e ; z]`` ``(*lead, B, f + d)`` and what the backward needs."""
+def _forward(
+    obs: Tensor, params: list[Tensor], layout: CARELayout, split: bool = False
+) -> tuple[Tensor | tuple[Tensor, Tensor], dict]:
+    """``[e ; z]`` ``(*lead, B, f + d)``, or with ``split`` ``e`` ``(*lead, B, f)`` and the task
+    encodings ``z`` ``(*lead, T, d)``; and what the backward needs."""
     saved: dict[str, Any] = {}
     z, w = _task_rows(params, layout, saved)
     w_in, b_in = (params[i] for i in layout.expert_in)
@@ -139,24 +142,32 @@ def _forward(obs: Tensor, params: list[Tensor], layout: CARELayout) -> tuple[Ten
     hw = hw.view(*lead, batch, k * h)
     e = torch.matmul(hw, w_out.flatten(-3, -2))  # (*lead, B, f)
     e_bias = torch.matmul(w, b_out)  # (*lead, T, f): the mixed output bias, per task
+    saved["hw"], saved["obs_aug"], saved["w_aug"] = hw, obs_aug, w_aug
+    if split:
+        e.view(*lead, num_tasks, per_task, f).add_(e_bias.unsqueeze(-2))
+        return (e, z), saved
     out = obs.new_empty(*lead, num_tasks, per_task, f + d)
     # The bias add and z's broadcast over each task's block write the output directly.
     torch.add(e.view(*lead, num_tasks, per_task, f), e_bias.unsqueeze(-2), out=out[..., :f])
     out[..., f:] = z.unsqueeze(-2)
-    saved["hw"], saved["obs_aug"], saved["w_aug"] = hw, obs_aug, w_aug
     return out.view(*lead, batch, f + d), saved
 
 
 def _backward(
-    grad_out: Tensor,
+    grad_out: Tensor | tuple[Tensor | None, Tensor | None],
     obs: Tensor,
     params: list[Tensor],
     saved: dict[str, Any],
     layout: CARELayout,
+    split: bool,
     needs_obs_grad: bool,
     needs_param_grad: tuple[bool, ...],
 ) -> tuple[Tensor | None, list[Tensor | None]]:
-    """Gradients of the observation and of every parameter asked for."""
+    """Gradients of the observation and of every parameter asked for.
+
+    ``grad_out``: the gradient of ``[e ; z]``, or with ``split`` those of ``e`` and of the task
+    encodings (either may be None).
+    """
     grads: list[Tensor | None] = [None] * len(params)
     w_out, b_out = (params[i] for i in layout.expert_out)
     z, w, hw = saved["z"], saved["w"], saved["hw"]
@@ -170,13 +181,19 @@ def _backward(
         return any(needs_param_grad[i] for i in indices)
 
     z_trains = not layout.detach_task_encoding and need(*layout.task_params)
-    # reshape, not view: the gradient may be a column slice (the critic's [x ; a] input).
-    grad_o = grad_out.reshape(*lead, num_tasks, per_task, f + d)
-    grad_z = grad_o[..., f:].sum(-2) if z_trains else None  # (*lead, T, d)
-    grad_obs = None
-    if not layout.detach_state_encoding:
+    if split:
+        grad_e_rows, grad_z = grad_out
+        grad_e = None if grad_e_rows is None else grad_e_rows.view(*lead, num_tasks, per_task, f)
+        if not z_trains:
+            grad_z = None
+    else:
+        # reshape, not view: the gradient may be a column slice (the critic's [x ; a] input).
+        grad_o = grad_out.reshape(*lead, num_tasks, per_task, f + d)
+        grad_z = grad_o[..., f:].sum(-2) if z_trains else None  # (*lead, T, d)
         grad_e = grad_o[..., :f]  # (*lead, T, P, f), a strided view
         grad_e_rows = grad_e.reshape(*lead, batch, f)
+    grad_obs = None
+    if not layout.detach_state_encoding and grad_e is not None:
         if need(*layout.expert_out):
             grads[layout.expert_out[0]] = torch.matmul(hw.mT, grad_e_rows).view(w_out.shape)
         grad_e_bias = grad_e.sum(-2)  # (*lead, T, f)
@@ -237,24 +254,31 @@ class _FusedGroupedCARE(FusedFunction):
     """The CARE encoder as a :class:`~ptsl_torchrl.modules.fused_function.FusedFunction`."""
 
     @staticmethod
-    def run(obs: Tensor, params: list[Tensor], layout: CARELayout) -> tuple[Tensor, dict]:
-        return _forward(obs, params, layout)
+    def run(
+        obs: Tensor, params: list[Tensor], layout: CARELayout, split: bool
+    ) -> tuple[Tensor | tuple[Tensor, Tensor], dict]:
+        return _forward(obs, params, layout, split)
 
     @staticmethod
     def grad(*args: Any) -> tuple[Tensor | None, list[Tensor | None]]:
         return _backward(*args)
 
 
-def fused_grouped_care(obs: Tensor, params: list[Tensor], layout: CARELayout) -> Tensor:
+def fused_grouped_care(
+    obs: Tensor, params: list[Tensor], layout: CARELayout, split: bool = False
+) -> Tensor | tuple[Tensor, Tensor]:
     """CARE's ``[e ; z]`` on a task-grouped batch with equal per-task counts.
 
     Args:
         obs: ``(B, obs_dim)``, rows task-major; ``B`` a multiple of ``layout.num_tasks``.
         params: the encoder's tensors, the frozen embeddings included, as ``layout`` indexes.
         layout: see :class:`CARELayout`.
+        split: return ``e`` and the task encodings of the ``T`` tasks apart instead of ``z``
+            copied onto every row.
 
     Returns:
-        ``(B, feature_dim + task_encoding_dim)``.
+        ``(B, feature_dim + task_encoding_dim)``, or with ``split`` ``e`` ``(B, feature_dim)``
+        and ``z`` ``(T, task_encoding_dim)``.
     """
     no_graph = layout.detach_state_encoding and layout.detach_task_encoding
     transformed = torch._C._are_functorch_transforms_active()
@@ -262,9 +286,9 @@ def fused_grouped_care(obs: Tensor, params: list[Tensor], layout: CARELayout) ->
         # Nothing to differentiate (acting, target values, or a fully detached output): the
         # kernels run directly, without the function's bookkeeping.
         with torch.no_grad():
-            return _forward(obs, params, layout)[0]
+            return _forward(obs, params, layout, split)[0]
     # A fully detached output under vmap still goes through the function: its rule is what
     # batches the ensemble (the kernels write into fresh buffers, which a batched tensor cannot
     # be copied into).
     with torch.no_grad() if no_graph else contextlib.nullcontext():
-        return _FusedGroupedCARE.call(obs, params, layout)
+        return _FusedGroupedCARE.call(obs, params, layout, split)

@@ -39,9 +39,11 @@ class FusedFunction(torch.autograd.Function):
 
     A subclass defines two static methods, looked up at each call:
 
-    * ``run(x, params, *static) -> (out, saved)``;
+    * ``run(x, params, *static) -> (out, saved)``, ``out`` a tensor or a tuple of tensors;
     * ``grad(grad_out, x, params, saved, *static, needs_x, needs_params) -> (grad_x, grads)``,
-      computing only the gradients asked for (``grads``: one entry per parameter, or None),
+      computing only the gradients asked for (``grads``: one entry per parameter, or None);
+      ``grad_out`` is the output's gradient, or for a tuple output the tuple of theirs (an
+      unused output's is None),
 
     and is called through :meth:`call`. ``ensemble=False``: the stored shapes; ``True``: every
     tensor has a leading ensemble axis (only the ``vmap`` rule passes ``True``; nested vmaps
@@ -62,17 +64,19 @@ class FusedFunction(torch.autograd.Function):
         raise NotImplementedError
 
     @classmethod
-    def call(cls, x: Tensor, params: list[Tensor], *static: Any) -> Tensor:
+    def call(cls, x: Tensor, params: list[Tensor], *static: Any) -> Tensor | tuple[Tensor, ...]:
         """Apply the function to ``x`` with ``params``; ``static`` is passed on to both halves."""
         return cls.apply(FusedCall(cls, static), False, x, *params)
 
     @staticmethod
-    def forward(call: FusedCall, ensemble: bool, x: Tensor, *params: Tensor) -> Tensor:
+    def forward(
+        call: FusedCall, ensemble: bool, x: Tensor, *params: Tensor
+    ) -> Tensor | tuple[Tensor, ...]:
         out, call.saved = call.function.run(x, list(params), *call.static)
         return out
 
     @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Tensor) -> None:
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
         call, _, x, *params = inputs
         ctx.call = call
         ctx.save_for_backward(x, *params)
@@ -82,10 +86,11 @@ class FusedFunction(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
-    def backward(ctx: Any, grad_out: Tensor | None) -> tuple[Tensor | None, ...]:
+    def backward(ctx: Any, *grad_outs: Tensor | None) -> tuple[Tensor | None, ...]:
         x, *params = ctx.saved_tensors
-        if grad_out is None:
+        if all(g is None for g in grad_outs):
             return (None,) * (3 + len(params))
+        grad_out = grad_outs[0] if len(grad_outs) == 1 else grad_outs
         call = ctx.call
         grad_x, grads = call.function.grad(
             grad_out,
@@ -106,7 +111,7 @@ class FusedFunction(torch.autograd.Function):
         ensemble: bool,
         x: Tensor,
         *params: Tensor,
-    ) -> tuple[Tensor, int]:
+    ) -> tuple[Any, Any]:
         # The vmapped axis becomes (part of) the ensemble axis: the same batched kernels run
         # on the stacked weights instead of one call per ensemble member.
         size = info.batch_size
@@ -118,6 +123,10 @@ class FusedFunction(torch.autograd.Function):
         xs = physical(x, in_dims[2])
         ps = [physical(p, d) for p, d in zip(params, in_dims[3:], strict=True)]
         out = call.function.apply(call, True, xs, *ps)
+        if isinstance(out, tuple):
+            if ensemble:
+                out = tuple(o.unflatten(0, (size, -1)) for o in out)
+            return out, (0,) * len(out)
         if ensemble:
             out = out.unflatten(0, (size, -1))
         return out, 0

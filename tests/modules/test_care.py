@@ -403,3 +403,82 @@ def test_fused_leaves_other_attention_networks_to_autograd(mt10_embeddings, monk
     enc.task_dispatch = "gather"
     torch.testing.assert_close(out, enc(obs, task_id))
     assert calls == []
+
+
+# ----------------------------------------------------------------------------- forward_split
+class _Split(torch.nn.Module):
+    """``[e ; z[task_id]]`` through ``forward_split`` (for functional_call)."""
+
+    def __init__(self, enc):
+        super().__init__()
+        self.enc = enc
+
+    def forward(self, obs, task_id):
+        e, z = self.enc.forward_split(obs, task_id)
+        return torch.cat([e, z[task_id]], dim=-1)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("detach", list(DETACH_OPTIONS))
+def test_forward_split_matches_forward(mt10_embeddings, monkeypatch, detach, fused):
+    """``e`` and the T task encodings apart: ``forward`` is their row-wise concatenation, and
+    a loss through them gives the gradients of the same loss through ``forward``."""
+    calls = _count_fused_calls(monkeypatch)
+    enc = _random_encoder(mt10_embeddings, 10, **DETACH_OPTIONS[detach])
+    enc.fused = fused
+    obs = torch.randn(3 * T, OBS, dtype=torch.float64, requires_grad=True)
+    task_id = grouped_task_ids(3 * T, T)
+    inputs = [obs, *enc.parameters()]
+    weights = torch.linspace(0.5, 1.5, enc.out_features, dtype=torch.float64)
+    with task_grouped():
+        e, z = enc.forward_split(obs, task_id)
+        out = enc(obs, task_id)
+    assert e.shape == (3 * T, enc.feature_dim) and z.shape == (T, enc.task_encoding_dim)
+    assert len(calls) == (2 if fused else 0)
+    split_out = torch.cat([e, z[task_id]], dim=-1)
+    torch.testing.assert_close(split_out, out)
+    assert e.requires_grad == (not enc.detach_state_encoding)
+    assert z.requires_grad == (not enc.detach_task_encoding)
+    if not out.requires_grad:
+        return
+    got = torch.autograd.grad((split_out.pow(2) * weights).sum(), inputs, allow_unused=True)
+    want = torch.autograd.grad((out.pow(2) * weights).sum(), inputs, allow_unused=True)
+    names = ["observation"] + [n for n, _ in enc.named_parameters()]
+    for name, g, w in zip(names, got, want, strict=True):
+        if w is None or g is None:  # cut off by a detach: none, or zeros
+            assert (g is None or not g.any()) and (w is None or not w.any()), name
+        else:
+            torch.testing.assert_close(g, w, msg=name)
+
+
+def test_forward_split_under_vmap(mt10_embeddings, monkeypatch):
+    """SACLoss's twin critics: both outputs batched over the stacked parameters, one call."""
+    calls = _count_fused_calls(monkeypatch)
+    encs = [_random_encoder(mt10_embeddings, s) for s in (11, 12)]
+    params, buffers = stack_module_state(encs)
+    obs = torch.randn(2 * T, OBS, dtype=torch.float64)
+    task_id = grouped_task_ids(2 * T, T)
+    split = _Split(encs[0])
+    leaves = list(params.values())
+    results = {}
+    for module, prefix in ((split, "enc."), (encs[0], "")):
+
+        def call(p, b, module=module, prefix=prefix):
+            state = {prefix + k: v for k, v in {**p, **b}.items()}
+            return functional_call(module, state, (obs, task_id))
+
+        with task_grouped():
+            out = torch.vmap(call)(params, buffers)
+        results[prefix] = out, torch.autograd.grad(out.pow(2).sum(), leaves)
+    assert len(calls) == 2  # one batched call each
+    torch.testing.assert_close(results["enc."][0], results[""][0])
+    for name, got, want in zip(params, results["enc."][1], results[""][1], strict=True):
+        torch.testing.assert_close(got, want, msg=name)
+
+
+def test_forward_split_is_none_off_the_grouped_path(mt10_embeddings):
+    enc = _encoder(mt10_embeddings)
+    obs, task_id = torch.randn(2 * T, OBS), grouped_task_ids(2 * T, T)
+    assert enc.forward_split(obs, task_id) is None  # outside a task_grouped block
+    with task_grouped():
+        assert enc.forward_split(obs[:-1], task_id[:-1]) is None  # T does not divide B
