@@ -666,6 +666,74 @@ class PTSLBackbone(nn.Module):
             xd_prev, td_prev = xd, td
         return h.reshape(*batch_shape, self.out_dim)
 
+    def folds_task_features(self, batch_size: int) -> bool:
+        """Whether :meth:`forward_with_task_features` folds the features into per-task terms.
+
+        True on the fused grouped path (see ``fused``) when layer 0 has a down projection, for
+        a batch of ``batch_size`` rows; elsewhere the method copies the features onto every
+        row and runs :meth:`forward`, which gives the same result at the cost of that copy.
+        """
+        return self._down_keys[0] is not None and self._use_fused(
+            self._resolve_dispatch(), batch_size
+        )
+
+    def forward_with_task_features(
+        self, x: Tensor, task_features: Tensor, task_id: Tensor, *, at: int
+    ) -> Tensor:
+        """:meth:`forward` of an input some of whose columns depend on the task only.
+
+        The input is ``x`` with ``task_features[task_id]`` inserted at column ``at``, e.g.
+        CARE's task encoding ``z`` inside the critic's ``[e ; z ; a]``. The first layer is
+        linear in those columns, so on the fused path their contribution is computed once per
+        task (``T`` rows) instead of once per row (see
+        :func:`~ptsl_torchrl.modules.ptsl_fused.fused_grouped_ptsl`); the result equals
+        ``forward`` of the full input, values and gradients.
+
+        Args:
+            x: ``(*B, in_dim - d_z)``, the other columns.
+            task_features: ``(T, d_z)``, one row per task.
+            task_id: ``(*B,)`` integer ids in ``[0, T)``.
+            at: column of the full input where the features start, ``0 <= at <= in_dim - d_z``.
+
+        Returns:
+            ``(*B, out_dim)``.
+        """
+        if task_features.dim() != 2 or task_features.shape[0] != self.num_tasks:
+            raise ValueError(
+                f"task_features must be (num_tasks={self.num_tasks}, d_z), got "
+                f"{tuple(task_features.shape)}"
+            )
+        width = task_features.shape[-1]
+        if x.shape[-1] + width != self.in_dim:
+            raise ValueError(
+                f"x has {x.shape[-1]} columns and task_features {width}: together they must "
+                f"make in_dim={self.in_dim}"
+            )
+        if isinstance(at, bool) or not isinstance(at, int) or not 0 <= at <= x.shape[-1]:
+            raise ValueError(f"at must be an integer in [0, {x.shape[-1]}], got {at!r}")
+        batch_shape = x.shape[:-1]
+        if task_id.shape != batch_shape:
+            raise ValueError(
+                f"task_id must have the batch shape of x, {tuple(batch_shape)}; "
+                f"got {tuple(task_id.shape)}"
+            )
+        h = x.reshape(-1, x.shape[-1])
+        if self.folds_task_features(h.shape[0]):
+            out = fused_grouped_ptsl(
+                h, self._fused_params(), self._fused_layout, self.num_tasks, task_features, at
+            )
+            return out.reshape(*batch_shape, self.out_dim)
+        ids = task_id.reshape(-1).long()
+        per_task, extra = divmod(ids.numel(), self.num_tasks)
+        if self._resolve_dispatch() == "grouped" and extra == 0:
+            # Task-major, equal counts: each task's row repeated over its block.
+            rows = task_features[:, None, :].expand(self.num_tasks, per_task, width)
+            rows = rows.reshape(-1, width)
+        else:
+            rows = task_features.index_select(0, ids)
+        full = torch.cat([h[:, :at], rows, h[:, at:]], dim=-1)
+        return self(full.reshape(*batch_shape, self.in_dim), task_id)
+
     def shared_trunk(self, x: Tensor) -> Tensor:
         """The shared layers alone (what the network computes at init), ``(*B, I) -> (*B, O)``."""
         h = x

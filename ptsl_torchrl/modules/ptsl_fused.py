@@ -55,19 +55,44 @@ class LayerSlots(NamedTuple):
 Layout = tuple[LayerSlots, ...]
 
 
+def _split_columns(m: Tensor, at: int, width: int) -> tuple[list[Tensor], Tensor]:
+    """``m``'s columns around ``[at, at + width)`` (one or two views) and those columns."""
+    rows = [p for p in (m[..., :at], m[..., at + width :]) if p.shape[-1]]
+    return rows, m[..., at : at + width]
+
+
+def _join_columns(rows: Tensor, cols: Tensor, at: int) -> Tensor:
+    """Inverse of :func:`_split_columns` for a gradient: ``cols`` inserted at ``at``."""
+    return torch.cat([rows[..., :at], cols, rows[..., at:]], dim=-1)
+
+
 def _forward(
-    x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int
+    x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int, task_at: int | None = None
 ) -> tuple[Tensor, list[Tensor]]:
     """The stack on the stored shapes, or with a leading ensemble axis: output, saved tensors.
 
     Saved, per layer: the ``[h ; td ; 1]`` buffer if the layer has an up projection, else its
     input ``h`` (layer 0's is ``x``, not saved); ``P_down h`` if the layer has a down
-    projection; the pre-activation if the next layer has a buffer.
+    projection; the pre-activation if the next layer has a buffer. With task features, then
+    layer 0's row weights, row projection and per-task projected features ``u``.
+
+    Task features (``task_at`` not None): the last tensor in ``params`` is a ``(T, d_z)`` table
+    whose row ``j`` is, for every row of task ``j``, the input columns ``[at, at + d_z)`` that
+    ``x`` leaves out. Layer 0 is linear in them, so they enter as per-task terms computed on
+    the ``T`` table rows instead of ``B`` copies in the GEMMs (layer 0 needs a down
+    projection):
+
+        SH(x) = x_r W_r^T + c_j,         c_j = z_j W_z^T                 (T, n_out)
+        TS_j(P_down x) = (x_r P_r^T) A_j + (b_j + u_j A_j),   u_j = z_j P_z^T   (T, D)
+
+    with ``W_r``/``P_r`` the weight columns of the row inputs ``x_r`` and ``W_z``/``P_z`` those
+    of the features.
     """
     *lead, batch, in_dim = x.shape
     per_task = batch // num_tasks
     last = len(layout) - 1
     saved: list[Tensor] = []
+    fold_saved: list[Tensor] = []
 
     def buffer_for(slots: LayerSlots, width: int) -> Tensor | None:
         """The ``[h ; td ; 1]`` buffer of a layer with an up projection, else ``None``.
@@ -94,7 +119,26 @@ def _forward(
             saved.append(buf)
         elif i > 0:
             saved.append(h)
-        if slots.down >= 0:
+        fold = i == 0 and task_at is not None
+        weight_parts = [weight]
+        if fold:
+            features = params[-1]  # ([E,] T, d_z)
+            width = features.shape[-1]
+            n_in = in_dim  # the row inputs only
+            weight_parts, weight_z = _split_columns(weight, task_at, width)
+            down_parts, down_z = _split_columns(params[slots.down], task_at, width)
+            down = down_parts[0] if len(down_parts) == 1 else torch.cat(down_parts, dim=-1)
+            shared_terms = torch.matmul(features, weight_z.mT)  # ([E,] T, n_out): c
+            projected = torch.matmul(features, down_z.mT)  # ([E,] T, D): u
+            task_bias = torch.baddbmm(
+                task_bias.reshape(-1, 1, d_out),
+                projected.reshape(-1, 1, d_in),
+                task_weight.reshape(-1, d_in, d_out),
+            )  # b_j + u_j A_j
+            fold_saved += [down, projected]
+            xd = torch.matmul(h, down.mT)
+            saved.append(xd)
+        elif slots.down >= 0:
             xd = torch.matmul(h, params[slots.down].mT)  # ([E,] B, D)
             saved.append(xd)
         else:
@@ -108,14 +152,20 @@ def _forward(
             buf[..., n_in:-1] = td
             buf[..., -1] = 1
             # ([E,] n_out, n_in + D + 1)
-            fused_weight = torch.cat([weight, params[slots.up], bias.unsqueeze(-1)], dim=-1)
+            fused_weight = torch.cat([*weight_parts, params[slots.up], bias.unsqueeze(-1)], dim=-1)
             y = torch.matmul(buf, fused_weight.mT)
+            row_weight = fused_weight[..., :n_in]
         else:
-            y = torch.matmul(h, weight.mT)
+            row_weight = weight_parts[0] if len(weight_parts) == 1 else torch.cat(weight_parts, -1)
+            y = torch.matmul(h, row_weight.mT)
             y += td
             y += bias.unsqueeze(-2)
+        if fold:
+            # c_j over task j's block of rows, before the activation.
+            y.view(*lead, num_tasks, per_task, n_out).add_(shared_terms.unsqueeze(-2))
+            fold_saved.insert(0, row_weight)
         if i == last:
-            return y, saved
+            return y, saved + fold_saved
         # ReLU straight into the next layer's buffer: no separate concatenation pass.
         buf = buffer_for(layout[i + 1], n_out)
         if buf is None:
@@ -135,6 +185,7 @@ def _backward(
     saved: list[Tensor],
     layout: Layout,
     num_tasks: int,
+    task_at: int | None,
     needs_input_grad: bool,
     needs_param_grad: tuple[bool, ...],
 ) -> tuple[Tensor | None, list[Tensor | None]]:
@@ -146,6 +197,10 @@ def _backward(
     *lead, batch, in_dim = x.shape
     per_task = batch // num_tasks
     grads: list[Tensor | None] = [None] * len(params)
+    if task_at is not None:
+        *saved, row_weight_0, down_0, projected = saved
+        features = params[-1]
+        features_index = len(params) - 1
 
     def need(*indices: int) -> bool:
         return any(k >= 0 and needs_param_grad[k] for k in indices)
@@ -203,12 +258,28 @@ def _backward(
         else:
             grad_y = grad
         need_grad_h = i > 0 or needs_input_grad
+        fold = i == 0 and task_at is not None
         weight = params[slots.weight]
+        if fold:
+            need_features = need(features_index)
+            # The per-task terms' gradients come from per-task sums over the rows.
+            need_c = need_features or need(slots.weight)
+            grad_c = None
+            if need_c:
+                grad_c = grad_y.reshape(*lead, num_tasks, per_task, -1).sum(-2)  # ([E,] T, n_out)
+
+            def join(grad_rows: Tensor, grad_cols: Tensor) -> Tensor:
+                return _join_columns(grad_rows, grad_cols, task_at)
+
+            weight = row_weight_0
         if buf is not None:
             if need(slots.weight, slots.up, slots.bias):
                 # ([E,] n_out, n_in + D + 1): W_SH, P_up and (from the ones column) b at once.
                 grad_fused = torch.matmul(grad_y.mT, buf)
-                accumulate(slots.weight, grad_fused[..., :n_in])
+                grad_weight = grad_fused[..., :n_in]
+                if fold and need(slots.weight):
+                    grad_weight = join(grad_weight, torch.matmul(grad_c.mT, features))
+                accumulate(slots.weight, grad_weight)
                 accumulate(slots.up, grad_fused[..., n_in:-1])
                 accumulate(slots.bias, grad_fused[..., -1])
             # Two GEMMs rather than one against the fused weight: grad_h stays contiguous, so
@@ -219,17 +290,46 @@ def _backward(
             if need(slots.bias):
                 accumulate(slots.bias, grad_y.sum(-2))
             if need(slots.weight):
-                accumulate(slots.weight, torch.matmul(grad_y.mT, h))
+                grad_weight = torch.matmul(grad_y.mT, h)
+                if fold:
+                    grad_weight = join(grad_weight, torch.matmul(grad_c.mT, features))
+                accumulate(slots.weight, grad_weight)
             grad_h = torch.matmul(grad_y, weight) if need_grad_h else None
             grad_td = grad_y
         grad_td = grad_td.reshape(-1, per_task, d_out)
         xd_grouped = xd.reshape(-1, per_task, d_in)
+        grad_tb = None
+        if need(slots.task_bias) or fold:
+            grad_tb = grad_td.sum(-2)  # (lead T, d_out)
         if need(slots.task_weight):
             grad_tw = torch.bmm(xd_grouped.mT, grad_td)
+            if fold:
+                # The u_j A_j bias term: + u_j^T (sum of task j's gradient rows).
+                grad_tw.baddbmm_(projected.reshape(-1, d_in, 1), grad_tb.unsqueeze(-2))
             accumulate(slots.task_weight, grad_tw.view(task_weight.shape))
         if need(slots.task_bias):
-            grad_tb = grad_td.sum(-2)
             accumulate(slots.task_bias, grad_tb.view(params[slots.task_bias].shape))
+        if fold:
+            _backward_task_features(
+                grads,
+                accumulate,
+                grad_c=grad_c,
+                grad_tb=grad_tb,
+                grad_td=grad_td,
+                h=h,
+                features=features,
+                weight=params[slots.weight],
+                down=params[slots.down],
+                row_down=down_0,
+                task_weight=task_weight,
+                slots=slots,
+                task_at=task_at,
+                need_down=need(slots.down),
+                need_features=need_features,
+                grad_h=grad_h,
+            )
+            grad = grad_h
+            break
         if not need_grad_h and not need(slots.down):
             break
         grad_xd = torch.bmm(grad_td, task_weight.reshape(-1, d_in, d_out).mT).view(
@@ -254,35 +354,101 @@ def _backward(
     return (grad if needs_input_grad else None), grads
 
 
+def _backward_task_features(
+    grads: list[Tensor | None],
+    accumulate: Any,
+    *,
+    grad_c: Tensor | None,
+    grad_tb: Tensor,
+    grad_td: Tensor,
+    h: Tensor,
+    features: Tensor,
+    weight: Tensor,
+    down: Tensor,
+    row_down: Tensor,
+    task_weight: Tensor,
+    slots: LayerSlots,
+    task_at: int,
+    need_down: bool,
+    need_features: bool,
+    grad_h: Tensor | None,
+) -> None:
+    """Layer 0's down projection, the row inputs and the task features (see :func:`_forward`).
+
+    ``grad_h`` (the row inputs' gradient) is completed in place; the projection's and the
+    features' gradients go to ``grads``.
+    """
+    *lead, num_tasks, width = features.shape
+    d_in, d_out = task_weight.shape[-2:]
+    flat_weight = task_weight.reshape(-1, d_in, d_out)
+    grad_u = None
+    if need_down or need_features:
+        # u_j enters through b_j + u_j A_j: its gradient is task j's summed rows times A_j^T.
+        grad_u = torch.bmm(grad_tb.unsqueeze(-2), flat_weight.mT).view(*lead, num_tasks, d_in)
+    if need_down or grad_h is not None:
+        grad_xd = torch.bmm(grad_td, flat_weight.mT).view(*h.shape[:-1], d_in)
+        if need_down:
+            grad_rows = torch.matmul(grad_xd.mT, h)
+            accumulate(
+                slots.down, _join_columns(grad_rows, torch.matmul(grad_u.mT, features), task_at)
+            )
+        if grad_h is not None:
+            if lead:
+                grad_h.baddbmm_(grad_xd, row_down)
+            else:
+                grad_h.addmm_(grad_xd, row_down)
+    if need_features:
+        cols = slice(task_at, task_at + width)
+        grad_features = torch.matmul(grad_c, weight[..., cols])
+        grad_features += torch.matmul(grad_u, down[..., cols])
+        grads[-1] = grad_features
+
+
 class _FusedGroupedPTSL(FusedFunction):
     """The PTSL stack as a :class:`~ptsl_torchrl.modules.fused_function.FusedFunction`."""
 
     @staticmethod
     def run(
-        x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int
+        x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int, task_at: int | None
     ) -> tuple[Tensor, list[Tensor]]:
-        return _forward(x, params, layout, num_tasks)
+        return _forward(x, params, layout, num_tasks, task_at)
 
     @staticmethod
     def grad(*args: Any) -> tuple[Tensor | None, list[Tensor | None]]:
         return _backward(*args)
 
 
-def fused_grouped_ptsl(x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int) -> Tensor:
+def fused_grouped_ptsl(
+    x: Tensor,
+    params: list[Tensor],
+    layout: Layout,
+    num_tasks: int,
+    task_features: Tensor | None = None,
+    task_at: int = 0,
+) -> Tensor:
     """Run a PTSL stack on a task-grouped batch with equal per-task counts.
 
     Args:
-        x: ``(B, I)``; ``B`` must be a multiple of ``num_tasks``, rows task-major.
+        x: ``(B, I)``; ``B`` must be a multiple of ``num_tasks``, rows task-major. With
+            ``task_features``, the input's other columns: ``(B, I - d_z)``.
         params: the stack's distinct tensors (a shared projection once).
         layout: per layer, where its tensors are in ``params``.
         num_tasks: ``T``.
+        task_features: ``(T, d_z)``, or None: per-task input columns (row ``j`` for every row
+            of task ``j``), inserted at column ``task_at`` of the input. Layer 0 must have a
+            down projection.
+        task_at: where ``task_features`` go among the input columns.
 
     Returns:
         ``(B, O)``, the backbone's output.
     """
+    at = None
+    if task_features is not None:
+        params = [*params, task_features]
+        at = task_at
     if not torch.is_grad_enabled() and not torch._C._are_functorch_transforms_active():
         # No graph to record (acting, target values): the stack runs directly, without the
         # autograd.Function's bookkeeping, which weighs most at acting batch sizes.
         # Under vmap the function's rule is still needed to batch the ensemble in one call.
-        return _forward(x, params, layout, num_tasks)[0]
-    return _FusedGroupedPTSL.call(x, params, layout, num_tasks)
+        return _forward(x, params, layout, num_tasks, at)[0]
+    return _FusedGroupedPTSL.call(x, params, layout, num_tasks, at)

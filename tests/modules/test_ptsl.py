@@ -429,6 +429,177 @@ def test_fused_is_once_differentiable():
         torch.autograd.grad(grad.sum(), x)
 
 
+# ----------------------------------------------------------------------------- task features
+# Layouts with P^0_down, where the features fold into per-task terms; the last has no up
+# projection on layer 0 (its task branch outputs H features).
+FOLD_LAYOUTS = {
+    "care_like": {},
+    "independent": {"shared_projection": False},
+    "one_output": {"out_dim": 1},
+    "no_first_up": {"hidden_dim": 4, "shared_projection": False},
+}
+FEATURES = 6  # d_z: the input's other 34 columns are per row
+
+
+def _spy_task_at(monkeypatch):
+    """The ``task_at`` of every call of the fused stack."""
+    from ptsl_torchrl.modules import ptsl_fused
+
+    calls = []
+    forward = ptsl_fused._forward
+    monkeypatch.setattr(
+        ptsl_fused, "_forward", lambda *a: calls.append(a[4] if len(a) > 4 else None) or forward(*a)
+    )
+    return calls
+
+
+def _with_features(x, z, task_id, at):
+    """The full input: ``z[task_id]`` inserted at column ``at`` of ``x``."""
+    return torch.cat([x[..., :at], z[task_id], x[..., at:]], dim=-1)
+
+
+def _fold_and_full(net, x, z, task_id, at, loss_fn, dispatch=None):
+    """Output and gradients (x, z, parameters) through forward_with_task_features and forward."""
+    results = {}
+    for fold in (True, False):
+        net.zero_grad()
+        xg = x.detach().clone().requires_grad_()
+        zg = z.detach().clone().requires_grad_()
+        with task_grouped():
+            if dispatch is not None:
+                net.task_dispatch = dispatch
+            if fold:
+                y = net.forward_with_task_features(xg, zg, task_id, at=at)
+            else:
+                y = net(_with_features(xg, zg, task_id, at), task_id)
+        loss_fn(y).backward()
+        results[fold] = (
+            y.detach(),
+            xg.grad.clone(),
+            zg.grad.clone(),
+            {n: p.grad.clone() for n, p in net.named_parameters()},
+        )
+    return results[True], results[False]
+
+
+def _assert_same(got, want):
+    for a, b in zip(got[:3], want[:3], strict=True):
+        torch.testing.assert_close(a, b)
+    assert got[3].keys() == want[3].keys()
+    for name in want[3]:
+        torch.testing.assert_close(got[3][name], want[3][name], msg=name)
+
+
+class _Inserted(nn.Module):
+    """``net`` on ``x`` with ``z``'s rows inserted at ``at``, folded or copied (functional_call)."""
+
+    def __init__(self, net, at, fold):
+        super().__init__()
+        self.net, self.at, self.fold = net, at, fold
+
+    def forward(self, x, z, task_id):
+        if self.fold:
+            return self.net.forward_with_task_features(x, z, task_id, at=self.at)
+        return self.net(_with_features(x, z, task_id, self.at), task_id)
+
+
+@pytest.mark.parametrize("at", [0, 10, 34])
+@pytest.mark.parametrize("layout", sorted(FOLD_LAYOUTS))
+def test_task_features_fold_into_the_first_layer(layout, at, monkeypatch):
+    """Per-task input columns given once per task: the network of the full input, exactly."""
+    calls = _spy_task_at(monkeypatch)
+    net = _net(**FOLD_LAYOUTS[layout]).double()
+    batch = 3 * T
+    x = torch.randn(batch, net.in_dim - FEATURES, dtype=torch.float64)
+    z = torch.randn(T, FEATURES, dtype=torch.float64)
+    weights = torch.randn(batch, net.out_dim, dtype=torch.float64)
+    task_id = grouped_task_ids(batch, T)
+    with task_grouped():
+        assert net.folds_task_features(batch)
+    got, want = _fold_and_full(net, x, z, task_id, at, lambda y: (y * weights).sum())
+    assert calls == [at, None]  # folded, then the fused stack on the full input
+    _assert_same(got, want)
+
+
+def test_task_features_fold_under_vmap(monkeypatch):
+    """SACLoss's twin critics: stacked parameters and per-member features, one batched call."""
+    calls = _spy_task_at(monkeypatch)
+    nets = [_net(seed=s, out_dim=1).double() for s in range(2)]
+    params, buffers = stack_module_state(nets)
+    base = _net(out_dim=1).double()
+    batch, at = 2 * T, 20
+    task_id = grouped_task_ids(batch, T)
+    x = torch.randn(batch, base.in_dim - FEATURES, dtype=torch.float64, requires_grad=True)
+    z = torch.randn(2, T, FEATURES, dtype=torch.float64, requires_grad=True)
+    leaves = [x, z, *params.values()]
+    results = {}
+    for fold in (True, False):
+
+        def call(p, b, z, fold=fold):
+            state = {f"net.{k}": v for k, v in {**p, **b}.items()}
+            return functional_call(_Inserted(base, at, fold), state, (x, z, task_id))
+
+        with task_grouped():
+            out = torch.vmap(call)(params, buffers, z)
+        results[fold] = out, torch.autograd.grad(out.square().sum(), leaves)
+    assert calls == [at, None]
+    torch.testing.assert_close(results[True][0], results[False][0])
+    for got, want in zip(results[True][1], results[False][1], strict=True):
+        torch.testing.assert_close(got, want)
+
+
+def test_task_features_without_grad(monkeypatch):
+    calls = _spy_task_at(monkeypatch)
+    net = _net()
+    x, z = torch.randn(2 * T, net.in_dim - FEATURES), torch.randn(T, FEATURES)
+    task_id = grouped_task_ids(2 * T, T)
+    with torch.no_grad(), task_grouped():
+        got = net.forward_with_task_features(x, z, task_id, at=3)
+        want = net(_with_features(x, z, task_id, 3), task_id)
+    torch.testing.assert_close(got, want)
+    assert calls == [3, None]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "batch", "dispatch"),
+    [
+        ({"in_dim": 7}, 2 * T, None),  # no P^0_down: TS^0 reads the input
+        ({"fused": False}, 2 * T, None),
+        ({"residual": "sum"}, 2 * T, None),
+        ({}, 2 * T + 1, None),  # uneven per-task counts
+        ({}, 2 * T, "bucketed"),
+        ({}, 2 * T, "gather"),
+    ],
+)
+def test_task_features_elsewhere_copy_them_onto_the_rows(overrides, batch, dispatch, monkeypatch):
+    calls = _spy_task_at(monkeypatch)
+    net = _net(**overrides).double()
+    if dispatch is not None:
+        net.task_dispatch = dispatch
+    x = torch.randn(batch, net.in_dim - FEATURES, dtype=torch.float64)
+    z = torch.randn(T, FEATURES, dtype=torch.float64)
+    task_id = grouped_task_ids(batch, T)
+    with task_grouped():
+        assert not net.folds_task_features(batch)
+    got, want = _fold_and_full(net, x, z, task_id, 1, lambda y: y.square().sum(), dispatch)
+    assert all(at is None for at in calls)
+    _assert_same(got, want)
+
+
+def test_task_features_reject_bad_input():
+    net = _net()
+    x, z = torch.randn(2 * T, net.in_dim - FEATURES), torch.randn(T, FEATURES)
+    task_id = grouped_task_ids(2 * T, T)
+    with pytest.raises(ValueError, match="task_features must be"):
+        net.forward_with_task_features(x, z[:-1], task_id, at=0)
+    with pytest.raises(ValueError, match="together they must make in_dim"):
+        net.forward_with_task_features(x[:, 1:], z, task_id, at=0)
+    with pytest.raises(ValueError, match="at must be an integer"):
+        net.forward_with_task_features(x, z, task_id, at=x.shape[-1] + 1)
+    with pytest.raises(ValueError, match="task_id must have the batch shape"):
+        net.forward_with_task_features(x, z, task_id[:-1], at=0)
+
+
 # ----------------------------------------------------------------------------- gradient flow
 def _grad_norms(net: PTSLBackbone, steps: int, lr: float = 1e-2) -> list[dict[str, float]]:
     """Per-parameter |grad| max at each of ``steps`` Adam steps on a regression loss."""
