@@ -87,6 +87,26 @@ LOG_STD_MAX = 2.0
 # ============================================================================================
 
 
+def _split_encoding(
+    net: ActorNetwork | QNetwork, observation: Tensor, task_id: Tensor
+) -> tuple[Tensor, Tensor] | None:
+    """``(e, z)`` if the encoder can give its task encodings apart and the trunk folds them.
+
+    CARE's output ``[e ; z_j]`` repeats ``z_j`` on every row of task ``j``; a PTSL trunk on a
+    grouped batch takes ``z`` once per task instead (``forward_with_task_features``), which
+    takes ``d`` columns out of its first layer's matmuls. Same values and gradients.
+    """
+    encoder, trunk = net.encoder, net.trunk
+    if (
+        not net.fold_task_encoding
+        or not hasattr(encoder, "forward_split")
+        or not hasattr(trunk, "folds_task_features")
+        or not trunk.folds_task_features(task_id.numel())
+    ):
+        return None
+    return encoder.forward_split(observation, task_id)
+
+
 class ActorNetwork(nn.Module):
     """``trunk(encoder(s, j), j)``: the policy trunk of every architecture but Soft-Mod.
 
@@ -96,6 +116,12 @@ class ActorNetwork(nn.Module):
             append); its ``task_encoder`` submodule, if any, is the language/task encoder.
         trunk: ``(x (*B, F), task_id (*B,)) -> (*B, 2 |A|)``.
 
+    Attributes:
+        fold_task_encoding: where the encoder gives its per-task part apart
+            (:meth:`~ptsl_torchrl.modules.CAREEncoder.forward_split`) and the trunk takes it
+            once per task (:meth:`~ptsl_torchrl.modules.PTSLBackbone.forward_with_task_features`),
+            pass it that way (default ``True``): same values and gradients, less work.
+
     Shapes:
         ``forward(observation (*B, I), task_id (*B,)) -> (*B, 2 |A|)`` (loc and raw log-std).
     """
@@ -104,11 +130,17 @@ class ActorNetwork(nn.Module):
         super().__init__()
         self.encoder = encoder
         self.trunk = trunk
+        self.fold_task_encoding = True
 
     def forward(self, observation: Tensor, task_id: Tensor) -> Tensor:
         """Policy parameters ``(*B, 2 |A|)`` of each row."""
-        x = observation if self.encoder is None else self.encoder(observation, task_id)
-        return self.trunk(x, task_id)
+        if self.encoder is None:
+            return self.trunk(observation, task_id)
+        split = _split_encoding(self, observation, task_id)
+        if split is not None:
+            e, z = split
+            return self.trunk.forward_with_task_features(e, z, task_id, at=e.shape[-1])
+        return self.trunk(self.encoder(observation, task_id), task_id)
 
 
 class QNetwork(nn.Module):
@@ -118,6 +150,9 @@ class QNetwork(nn.Module):
         encoder: as for :class:`ActorNetwork`.
         trunk: ``(x (*B, F + |A|), task_id (*B,)) -> (*B, 1)``.
 
+    Attributes:
+        fold_task_encoding: as for :class:`ActorNetwork`.
+
     Shapes:
         ``forward(observation (*B, I), action (*B, A), task_id (*B,)) -> (*B, 1)``.
     """
@@ -126,10 +161,19 @@ class QNetwork(nn.Module):
         super().__init__()
         self.encoder = encoder
         self.trunk = trunk
+        self.fold_task_encoding = True
 
     def forward(self, observation: Tensor, action: Tensor, task_id: Tensor) -> Tensor:
         """Q value ``(*B, 1)`` of each row."""
-        x = observation if self.encoder is None else self.encoder(observation, task_id)
+        if self.encoder is None:
+            return self.trunk(torch.cat([observation, action], dim=-1), task_id)
+        split = _split_encoding(self, observation, task_id)
+        if split is not None:
+            # [e ; z ; a] with z given once per task.
+            e, z = split
+            x = torch.cat([e, action], dim=-1)
+            return self.trunk.forward_with_task_features(x, z, task_id, at=e.shape[-1])
+        x = self.encoder(observation, task_id)
         return self.trunk(torch.cat([x, action], dim=-1), task_id)
 
 
