@@ -26,7 +26,7 @@ DEVICE=${DEVICE:-cuda}
 TRAIN_SECONDS=${TRAIN_SECONDS:-300}
 ENV_STRATEGY=${ENV_STRATEGY:-async}
 COMPILE=${COMPILE:-true}
-BENCH_ARGS=${BENCH_ARGS:---quick --autograd-ptsl --autograd-care --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
+BENCH_ARGS=${BENCH_ARGS:---quick --autograd-ptsl --autograd-care --unfolded --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
 PY=${PY:-python3}
 mkdir -p "$OUT"
 start=$(date +%s)

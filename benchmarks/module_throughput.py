@@ -6,7 +6,9 @@ networks on ``(observation, action, task_id)``, summed and back-propagated, at t
 ``task_grouped()``, as the training recipe does. PTSL architectures are also timed on random ids
 (the ``bucketed`` path) and with the authors' per-sample weight gather (``gather``), with
 ``--autograd-ptsl`` on grouped ids without the backbone's fused function (``autograd``), and
-CARE architectures with ``--autograd-care`` without the encoder's fused function (``ag-care``).
+CARE architectures with ``--autograd-care`` without the encoder's fused function (``ag-care``),
+and CARE+PTSL with ``--unfolded`` with CARE's task encoding copied onto every row of the PTSL
+trunks' input instead of taken once per task (``unfolded``; ``fold_task_encoding=False``).
 
 Rounds interleave all configurations (every other round in reverse order) so that machine
 noise hits them alike and none always runs after the same neighbour; the best round of
@@ -20,6 +22,7 @@ benchmark.
     python benchmarks/module_throughput.py --threads 1 --clock cpu   # steadier on a busy machine
     python benchmarks/module_throughput.py --autograd-ptsl   # + PTSL without its fused function
     python benchmarks/module_throughput.py --autograd-care   # + CARE without its fused function
+    python benchmarks/module_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
 
 ``--clock cpu`` times with the process's CPU time instead of the wall clock: on a machine shared
 with other jobs it is far less disturbed by preemption (use it with ``--threads 1``; with more
@@ -39,7 +42,7 @@ from collections.abc import Callable
 
 import torch
 
-from ptsl_torchrl.models import init_weights_, make_networks
+from ptsl_torchrl.models import ActorNetwork, QNetwork, init_weights_, make_networks
 from ptsl_torchrl.modules import (
     CAREEncoder,
     PTSLBackbone,
@@ -59,12 +62,18 @@ CARE_ARCHS = ("care", "care_ptsl")
 
 
 def make_step(
-    name: str, batch_size: int, dispatch: str, fused: bool = True, fused_care: bool = True
+    name: str,
+    batch_size: int,
+    dispatch: str,
+    fused: bool = True,
+    fused_care: bool = True,
+    fold: bool = True,
 ) -> Callable[[], None]:
     """A closure running one forward + backward of the preset's actor and twin critics.
 
     ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``),
-    ``fused_care=False`` the CARE encoders (``CAREEncoder.fused``).
+    ``fused_care=False`` the CARE encoders (``CAREEncoder.fused``), ``fold=False`` copies CARE's
+    task encoding onto every row of a PTSL trunk's input (``fold_task_encoding``).
     """
     preset = PRESETS[name]
     actor, q1 = make_networks(
@@ -84,6 +93,8 @@ def make_step(
                 module.fused = fused
             elif isinstance(module, CAREEncoder):
                 module.fused = fused_care
+            elif isinstance(module, ActorNetwork | QNetwork):
+                module.fold_task_encoding = fold
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(batch_size, preset.observation_dim, generator=gen)
     action = torch.rand(batch_size, ACTION_DIM, generator=gen) * 2 - 1
@@ -129,6 +140,12 @@ def main() -> None:
         "(CAREEncoder.fused=False): a same-run before/after of its fused function",
     )
     parser.add_argument(
+        "--unfolded",
+        action="store_true",
+        help="also time grouped CARE+PTSL with CARE's task encoding copied onto every row of "
+        "the trunks' input (fold_task_encoding=False)",
+    )
+    parser.add_argument(
         "--clock", choices=["wall", "cpu"], default="wall", help="wall clock or process CPU time"
     )
     parser.add_argument(
@@ -152,17 +169,21 @@ def main() -> None:
                 dispatches.append("autograd")
             if arch in CARE_ARCHS and args.autograd_care:
                 dispatches.append("ag-care")
+            if arch == "care_ptsl" and args.unfolded:
+                dispatches.append("unfolded")
             if arch in PTSL_ARCHS:
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
-                # "autograd" / "ag-care": the grouped path without the PTSL / CARE fused function.
-                path = "grouped" if dispatch in ("autograd", "ag-care") else dispatch
+                # "autograd" / "ag-care": the grouped path without the PTSL / CARE fused function;
+                # "unfolded": without the task encoding taken once per task.
+                path = "grouped" if dispatch in ("autograd", "ag-care", "unfolded") else dispatch
                 configs[(bench, arch, dispatch)] = make_step(
                     name,
                     args.batch_size,
                     path,
                     fused=dispatch != "autograd",
                     fused_care=dispatch != "ag-care",
+                    fold=dispatch != "unfolded",
                 )
     for step in configs.values():  # warm-up (allocator, first-call overheads)
         step()
@@ -225,6 +246,12 @@ def main() -> None:
             for bench in args.benchmarks
         )
         print(f"care_ptsl/mtsac ratio (autograd CARE ops): {before:.2f}")
+    if args.unfolded:
+        before = max(
+            over((bench, "care_ptsl", "unfolded"), (bench, BASELINE, "grouped"))
+            for bench in args.benchmarks
+        )
+        print(f"care_ptsl/mtsac ratio (task encoding not folded): {before:.2f}")
     print(f"care_ptsl/mtsac ratio: {headline:.2f}")
 
 

@@ -25,6 +25,7 @@ Examples::
     python benchmarks/update_throughput.py --presets mtsac_mt10_v3 care_ptsl_mt10_v3
     python benchmarks/update_throughput.py --autograd-ptsl   # + PTSL without its fused function
     python benchmarks/update_throughput.py --autograd-care   # + CARE without its fused function
+    python benchmarks/update_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ptsl_torchrl import keys
-from ptsl_torchrl.models import make_qvalue_nets
+from ptsl_torchrl.models import ActorNetwork, QNetwork, make_qvalue_nets
 from ptsl_torchrl.modules import CAREEncoder, PTSLBackbone, grouped_task_ids
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 from ptsl_torchrl.params import ACTION_DIM, PRESETS, build_preset, count_parameters
@@ -61,6 +62,13 @@ AUTOGRAD_MODE = "autograd"
 #: Families with a CARE encoder, timed a second time with ``--autograd-care``, in this mode.
 CARE_FAMILIES = ("care",)
 AUTOGRAD_CARE_MODE = "ag-care"
+#: Families whose CARE encoder feeds a PTSL trunk, timed a second time with ``--unfolded``, in
+#: this mode: ``z`` copied onto every row of the trunk's input instead of taken once per task
+#: (``fold_task_encoding=False``).
+FOLD_FAMILIES = ("care_ptsl",)
+UNFOLDED_MODE = "unfolded"
+#: Modes timed against the eager baseline.
+EAGER_VARIANTS = ("eager", AUTOGRAD_MODE, AUTOGRAD_CARE_MODE, UNFOLDED_MODE)
 
 
 @dataclass
@@ -133,11 +141,13 @@ def build_case(
     grouped: bool,
     fused: bool = True,
     fused_care: bool = True,
+    fold: bool = True,
 ) -> _Case:
     """The preset's networks, loss, optimizers, target updater and update function.
 
     ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``),
-    ``fused_care=False`` the CARE encoders (``CAREEncoder.fused``).
+    ``fused_care=False`` the CARE encoders (``CAREEncoder.fused``), ``fold=False`` copies CARE's
+    task encoding onto every row of a PTSL trunk's input (``fold_task_encoding``).
     """
     spec = PRESETS[preset]
     actor, qvalue = build_preset(preset)
@@ -146,6 +156,8 @@ def build_case(
             module.fused = fused
         elif isinstance(module, CAREEncoder):
             module.fused = fused_care
+        elif isinstance(module, ActorNetwork | QNetwork):
+            module.fold_task_encoding = fold
     num_params = count_parameters(actor, qvalue, spec.num_tasks)["paper"]
     loss = MultiTaskSACLoss(
         actor.to(device),
@@ -166,7 +178,15 @@ def build_case(
     if compile:
         mode = "compiled"
     else:
-        mode = AUTOGRAD_MODE if not fused else AUTOGRAD_CARE_MODE if not fused_care else "eager"
+        mode = (
+            AUTOGRAD_MODE
+            if not fused
+            else AUTOGRAD_CARE_MODE
+            if not fused_care
+            else UNFOLDED_MODE
+            if not fold
+            else "eager"
+        )
     return _Case(preset, mode, num_params, update, batch)
 
 
@@ -237,7 +257,7 @@ def ratio(
     """
     if case is None:
         return None
-    mode = "eager" if case.mode in (AUTOGRAD_MODE, AUTOGRAD_CARE_MODE) else case.mode
+    mode = "eager" if case.mode in EAGER_VARIANTS else case.mode
     base = _find(cases, baseline, case.benchmark, mode)
     return None if base is None else _over(case, base, stat)
 
@@ -309,6 +329,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="also time the CARE families with the encoder's plain autograd ops "
         "(CAREEncoder.fused=False), interleaved with the rest",
     )
+    parser.add_argument(
+        "--unfolded",
+        action="store_true",
+        help="also time CARE+PTSL with CARE's task encoding copied onto every row of the "
+        "trunk's input (fold_task_encoding=False), interleaved with the rest",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
@@ -333,23 +359,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.manual_seed(0)
 
     presets = args.presets or default_presets(args.state)
-    # (compile, fused PTSL, fused CARE) per timed variant.
-    modes = [(False, True, True)] + ([(True, True, True)] if args.compile else [])
+    # (compile, fused PTSL, fused CARE, folded task encoding) per timed variant.
+    modes = [(False, True, True, True)] + ([(True, True, True, True)] if args.compile else [])
     if args.autograd_ptsl:
-        modes.append((False, False, True))
+        modes.append((False, False, True, True))
     if args.autograd_care:
-        modes.append((False, True, False))
+        modes.append((False, True, False, True))
+    if args.unfolded:
+        modes.append((False, True, True, False))
     print(
         f"device={device} threads={torch.get_num_threads()} batch={args.batch_size} "
         f"order={args.order} grouped={not args.no_grouped} clock={args.clock} "
         f"torch={torch.__version__}"
     )
     cases = []
-    for compile, fused, fused_care in modes:
+    for compile, fused, fused_care, fold in modes:
         for preset in presets:
             if not fused and not preset.startswith(PTSL_FAMILIES):
                 continue
             if not fused_care and not preset.startswith(CARE_FAMILIES):
+                continue
+            if not fold and not preset.startswith(FOLD_FAMILIES):
                 continue
             case = build_case(
                 preset,
@@ -360,6 +390,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 grouped=not args.no_grouped,
                 fused=fused,
                 fused_care=fused_care,
+                fold=fold,
             )
             start = time.perf_counter()
             for _ in range(args.warmup):
@@ -416,6 +447,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.autograd_care:
         value = ratio(cases, _find(cases, "care_ptsl", "MT10", AUTOGRAD_CARE_MODE), args.stat)
         print(f"care_ptsl/mtsac ratio (autograd CARE ops): {_fmt(value)}")
+    if args.unfolded:
+        value = ratio(cases, _find(cases, "care_ptsl", "MT10", UNFOLDED_MODE), args.stat)
+        print(f"care_ptsl/mtsac ratio (task encoding not folded): {_fmt(value)}")
     value = ratio(cases, _find(cases, "care_ptsl", "MT10", "eager"), args.stat)
     print(f"care_ptsl/mtsac ratio: {_fmt(value)}")
     return 0

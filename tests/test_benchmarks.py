@@ -30,21 +30,27 @@ def test_update_benchmark_with_the_autograd_paths(capsys):
     module = _load("update_throughput")
     argv = ["--presets", "mtsac_matched_mt10_v3", "care_ptsl_mt10_v3", "--batch-size", "20"]
     argv += ["--rounds", "2", "--iters", "1", "--warmup", "1", "--autograd-ptsl"]
-    assert module.main([*argv, "--autograd-care", "--stat", "paired", "--profile"]) == 0
+    argv += ["--autograd-care", "--unfolded", "--stat", "paired", "--profile"]
+    assert module.main(argv) == 0
     out = capsys.readouterr().out
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out and "op self ms" in out
+    assert "task encoding not folded" in out
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+
+
+PAIRED = ["--stat", "paired"]
 
 
 def test_module_benchmark(capsys, monkeypatch):
     argv = ["--batch-size", "20", "--rounds", "1", "--iters", "1", "--benchmarks", "MT10"]
     _run(
         "module_throughput",
-        [*argv, "--no-gather", "--autograd-ptsl", "--autograd-care", "--stat", "paired"],
+        [*argv, "--no-gather", "--autograd-ptsl", "--autograd-care", "--unfolded", *PAIRED],
         monkeypatch,
     )
     out = capsys.readouterr().out
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out
+    assert "task encoding not folded" in out
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 
