@@ -87,6 +87,13 @@ LOG_STD_MAX = 2.0
 # ============================================================================================
 
 
+#: Fewest rows a batch needs for the actor and Q networks to fold CARE's task encoding into the
+#: PTSL trunk (see ``_split_encoding``). The saving grows with the rows, the cost (a few more,
+#: small ops) does not: below this, e.g. when acting with one env per task, copying ``z`` onto
+#: the rows is as fast or faster.
+FOLD_MIN_ROWS = 256
+
+
 def _split_encoding(
     net: ActorNetwork | QNetwork, observation: Tensor, task_id: Tensor
 ) -> tuple[Tensor, Tensor] | None:
@@ -101,6 +108,7 @@ def _split_encoding(
         not net.fold_task_encoding
         or not hasattr(encoder, "forward_split")
         or not hasattr(trunk, "folds_task_features")
+        or task_id.numel() < FOLD_MIN_ROWS
         or not trunk.folds_task_features(task_id.numel())
     ):
         return None
@@ -120,7 +128,8 @@ class ActorNetwork(nn.Module):
         fold_task_encoding: where the encoder gives its per-task part apart
             (:meth:`~ptsl_torchrl.modules.CAREEncoder.forward_split`) and the trunk takes it
             once per task (:meth:`~ptsl_torchrl.modules.PTSLBackbone.forward_with_task_features`),
-            pass it that way (default ``True``): same values and gradients, less work.
+            pass it that way (default ``True``; batches of ``FOLD_MIN_ROWS`` rows or more):
+            same values and gradients, less work.
 
     Shapes:
         ``forward(observation (*B, I), task_id (*B,)) -> (*B, 2 |A|)`` (loc and raw log-std).

@@ -12,6 +12,7 @@ from torchrl.data import Bounded, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 
+from ptsl_torchrl import models
 from ptsl_torchrl.keys import ACTION, LOC, OBSERVATION, SCALE, STATE_ACTION_VALUE, TASK_ID
 from ptsl_torchrl.models import (
     ARCHS,
@@ -293,6 +294,7 @@ def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(monkeypatch)
     calls = []
     forward = ptsl_fused._forward
     monkeypatch.setattr(ptsl_fused, "_forward", lambda *a: calls.append(a[4]) or forward(*a))
+    monkeypatch.setattr(models, "FOLD_MIN_ROWS", 2 * T)  # fold this small batch too
     actor, qvalue = _build("care_ptsl")
     loss = MultiTaskSACLoss(
         actor.double(), make_qvalue_nets(qvalue.double()), num_tasks=T, loss_function="l2"
@@ -326,3 +328,19 @@ def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(monkeypatch)
         torch.testing.assert_close(got_out[key], want_out[key], msg=key)
     for name in want_grads:
         torch.testing.assert_close(got_grads[name], want_grads[name], msg=name)
+
+
+def test_small_batches_copy_the_task_encoding(monkeypatch):
+    """Below FOLD_MIN_ROWS (acting with one env per task) z is copied onto the rows."""
+    from ptsl_torchrl.modules import ptsl_fused
+
+    calls = []
+    forward = ptsl_fused._forward
+    monkeypatch.setattr(ptsl_fused, "_forward", lambda *a: calls.append(a[4]) or forward(*a))
+    _, qvalue = _build("care_ptsl")
+    rows = -(-models.FOLD_MIN_ROWS // T) * T  # the smallest grouped batch that folds
+    with torch.no_grad(), task_grouped():
+        qvalue(_sac_batch(T, grouped=True))
+        assert calls == [None]
+        qvalue(_sac_batch(rows, grouped=True))
+        assert calls[1:] == [50]  # z starts after CARE's 50 state features

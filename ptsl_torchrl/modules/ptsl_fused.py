@@ -240,7 +240,9 @@ def _backward(
             pos += 1
         pre_activations.append(pre)
 
-    grad = grad_out
+    # An expanded gradient (a plain ``.sum()`` of the output has stride 0) would make every
+    # batched matmul below copy its per-task blocks one by one: one copy here instead.
+    grad = grad_out.contiguous()
     for i in range(len(layout) - 1, -1, -1):
         slots = layout[i]
         buf, h, xd = layers[i]
