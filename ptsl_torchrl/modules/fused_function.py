@@ -7,6 +7,7 @@ that also runs under ``torch.vmap`` (SACLoss's twin critics) and ``torch.func.gr
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import torch
@@ -130,3 +131,10 @@ class FusedFunction(torch.autograd.Function):
         if ensemble:
             out = out.unflatten(0, (size, -1))
         return out, 0
+
+
+# ``autograd.Function.apply`` binds its arguments to ``forward``'s signature on every call (to
+# fill in defaults for ``setup_context``), and ``inspect.signature`` rebuilds that signature
+# each time: tens of microseconds per call, against a few for the binding itself. A stored
+# ``__signature__`` is what ``inspect.signature`` returns directly.
+FusedFunction.forward.__signature__ = inspect.signature(FusedFunction.forward)
