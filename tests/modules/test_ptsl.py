@@ -521,12 +521,14 @@ def test_task_features_fold_into_the_first_layer(layout, at, monkeypatch):
     _assert_same(got, want)
 
 
-def test_task_features_fold_under_vmap(monkeypatch):
-    """SACLoss's twin critics: stacked parameters and per-member features, one batched call."""
+@pytest.mark.parametrize("fused", [True, False])
+def test_task_features_fold_under_vmap(fused, monkeypatch):
+    """SACLoss's twin critics: stacked parameters and per-member features, one batched call
+    (``fused=False``: the rows get their copies, under vmap too)."""
     calls = _spy_task_at(monkeypatch)
     nets = [_net(seed=s, out_dim=1).double() for s in range(2)]
     params, buffers = stack_module_state(nets)
-    base = _net(out_dim=1).double()
+    base = _net(out_dim=1, fused=fused).double()
     batch, at = 2 * T, 20
     task_id = grouped_task_ids(batch, T)
     x = torch.randn(batch, base.in_dim - FEATURES, dtype=torch.float64, requires_grad=True)
@@ -542,7 +544,7 @@ def test_task_features_fold_under_vmap(monkeypatch):
         with task_grouped():
             out = torch.vmap(call)(params, buffers, z)
         results[fold] = out, torch.autograd.grad(out.square().sum(), leaves)
-    assert calls == [at, None]
+    assert calls == ([at, None] if fused else [])
     torch.testing.assert_close(results[True][0], results[False][0])
     for got, want in zip(results[True][1], results[False][1], strict=True):
         torch.testing.assert_close(got, want)
