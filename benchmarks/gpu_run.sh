@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # GPU check, sized to finish within 10 minutes on a one-GPU machine:
 #   1. install the package (offline from a wheel folder when the machine has no network);
-#   2. time one full SAC update per architecture, eager (fused PTSL and CARE, and their plain
-#      autograd ops) and torch.compile'd;
+#   2. time one full SAC update per architecture, eager (fused PTSL and CARE, their plain
+#      autograd ops, CARE+PTSL with z copied onto the rows) and torch.compile'd;
 #   3. train CARE+PTSL on MT10 (paper protocol) for as many steps as fit in TRAIN_SECONDS;
 #   4. write the logs and the results report (curve PNG, markdown, JSON) under $OUT.
 #
