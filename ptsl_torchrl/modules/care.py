@@ -345,6 +345,21 @@ class CAREEncoder(nn.Module):
         hw = torch.relu(torch.baddbmm(b_in, obs, w_in))  # (T, P, K h) = [w_k h_k]_k
         return hw @ out.weight.flatten(0, 1) + e_bias_all[:, None]  # (T, P, f)
 
+    def _run_fused(
+        self, observation: Tensor, *, split: bool
+    ) -> Tensor | tuple[Tensor, Tensor] | None:
+        """The fused function on a grouped batch (see ``fused``); None where it cannot run."""
+        if not self.fused or torch.compiler.is_compiling():
+            return None
+        fused = self._fused_layout()
+        if fused is None:
+            return None
+        layout, slots = fused
+        # Read at call time, not cached: TorchRL swaps parameters in (to_module, vmap) as plain
+        # tensors, which get_parameter would refuse.
+        params = [getattr(mod, attr) for mod, attr in slots]
+        return fused_grouped_care(observation.reshape(-1, self.obs_dim), params, layout, split)
+
     def forward_split(self, observation: Tensor, task_id: Tensor) -> tuple[Tensor, Tensor] | None:
         """The state encoding and the task encodings apart, on the grouped path.
 
@@ -364,14 +379,9 @@ class CAREEncoder(nn.Module):
         grouped = self._grouped_size(task_id)
         if grouped is None:
             return None
-        fused = None
-        if self.fused and not torch.compiler.is_compiling():
-            fused = self._fused_layout()
-        if fused is not None:
-            layout, slots = fused
-            params = [getattr(mod, attr) for mod, attr in slots]
-            obs = observation.reshape(-1, self.obs_dim)
-            e, z = fused_grouped_care(obs, params, layout, split=True)
+        split = self._run_fused(observation, split=True)
+        if split is not None:
+            e, z = split
         else:
             w_all, z = self._task_tables()
             e = self._grouped_state_encoding(observation, w_all, grouped[1])
@@ -393,15 +403,9 @@ class CAREEncoder(nn.Module):
         """
         k, f, d = self.num_experts, self.feature_dim, self.task_encoding_dim
         grouped = self._grouped_size(task_id)
-        if grouped is not None and self.fused and not torch.compiler.is_compiling():
-            fused = self._fused_layout()
-            if fused is not None:
-                layout, slots = fused
-                # Read at call time, not cached: TorchRL swaps parameters in (to_module, vmap)
-                # as plain tensors, which get_parameter would refuse.
-                params = [getattr(mod, attr) for mod, attr in slots]
-                obs = observation.reshape(-1, self.obs_dim)
-                out = fused_grouped_care(obs, params, layout)
+        if grouped is not None:
+            out = self._run_fused(observation, split=False)
+            if out is not None:
                 return out.view(*task_id.shape, f + d)
         w_all, z_all = self._task_tables()
         if grouped is not None:

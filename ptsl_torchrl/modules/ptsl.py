@@ -723,14 +723,8 @@ class PTSLBackbone(nn.Module):
                 h, self._fused_params(), self._fused_layout, self.num_tasks, task_features, at
             )
             return out.reshape(*batch_shape, self.out_dim)
-        ids = task_id.reshape(-1).long()
-        per_task, extra = divmod(ids.numel(), self.num_tasks)
-        if self._resolve_dispatch() == "grouped" and extra == 0:
-            # Task-major, equal counts: each task's row repeated over its block.
-            rows = task_features[:, None, :].expand(self.num_tasks, per_task, width)
-            rows = rows.reshape(-1, width)
-        else:
-            rows = task_features.index_select(0, ids)
+        # Elsewhere (the networks only call this where it folds) each row gets its copy.
+        rows = task_features.index_select(0, task_id.reshape(-1).long())
         full = torch.cat([h[:, :at], rows, h[:, at:]], dim=-1)
         return self(full.reshape(*batch_shape, self.in_dim), task_id)
 

@@ -61,6 +61,11 @@ def _split_columns(m: Tensor, at: int, width: int) -> tuple[list[Tensor], Tensor
     return rows, m[..., at : at + width]
 
 
+def _cat_columns(parts: list[Tensor]) -> Tensor:
+    """One tensor of ``parts`` side by side (no copy for a single part)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
+
+
 def _join_columns(rows: Tensor, cols: Tensor, at: int) -> Tensor:
     """Inverse of :func:`_split_columns` for a gradient: ``cols`` inserted at ``at``."""
     return torch.cat([rows[..., :at], cols, rows[..., at:]], dim=-1)
@@ -92,7 +97,7 @@ def _forward(
     per_task = batch // num_tasks
     last = len(layout) - 1
     saved: list[Tensor] = []
-    fold_saved: list[Tensor] = []
+    fold_saved: list[Tensor] = []  # layer 0's, with task features: last in the saved list
 
     def buffer_for(slots: LayerSlots, width: int) -> Tensor | None:
         """The ``[h ; td ; 1]`` buffer of a layer with an up projection, else ``None``.
@@ -127,7 +132,7 @@ def _forward(
             n_in = in_dim  # the row inputs only
             weight_parts, weight_z = _split_columns(weight, task_at, width)
             down_parts, down_z = _split_columns(params[slots.down], task_at, width)
-            down = down_parts[0] if len(down_parts) == 1 else torch.cat(down_parts, dim=-1)
+            row_down = _cat_columns(down_parts)
             shared_terms = torch.matmul(features, weight_z.mT)  # ([E,] T, n_out): c
             projected = torch.matmul(features, down_z.mT)  # ([E,] T, D): u
             task_bias = torch.baddbmm(
@@ -135,8 +140,7 @@ def _forward(
                 projected.reshape(-1, 1, d_in),
                 task_weight.reshape(-1, d_in, d_out),
             )  # b_j + u_j A_j
-            fold_saved += [down, projected]
-            xd = torch.matmul(h, down.mT)
+            xd = torch.matmul(h, row_down.mT)
             saved.append(xd)
         elif slots.down >= 0:
             xd = torch.matmul(h, params[slots.down].mT)  # ([E,] B, D)
@@ -156,14 +160,14 @@ def _forward(
             y = torch.matmul(buf, fused_weight.mT)
             row_weight = fused_weight[..., :n_in]
         else:
-            row_weight = weight_parts[0] if len(weight_parts) == 1 else torch.cat(weight_parts, -1)
+            row_weight = _cat_columns(weight_parts)
             y = torch.matmul(h, row_weight.mT)
             y += td
             y += bias.unsqueeze(-2)
         if fold:
             # c_j over task j's block of rows, before the activation.
             y.view(*lead, num_tasks, per_task, n_out).add_(shared_terms.unsqueeze(-2))
-            fold_saved.insert(0, row_weight)
+            fold_saved = [row_weight, row_down, projected]
         if i == last:
             return y, saved + fold_saved
         # ReLU straight into the next layer's buffer: no separate concatenation pass.
@@ -198,7 +202,7 @@ def _backward(
     per_task = batch // num_tasks
     grads: list[Tensor | None] = [None] * len(params)
     if task_at is not None:
-        *saved, row_weight_0, down_0, projected = saved
+        *saved, row_weight_0, row_down_0, projected = saved
         features = params[-1]
         features_index = len(params) - 1
 
@@ -261,45 +265,35 @@ def _backward(
             grad_y = grad
         need_grad_h = i > 0 or needs_input_grad
         fold = i == 0 and task_at is not None
-        weight = params[slots.weight]
-        if fold:
-            need_features = need(features_index)
+        weight = row_weight_0 if fold else params[slots.weight]
+        grad_c = None
+        if fold and (need(features_index) or need(slots.weight)):
             # The per-task terms' gradients come from per-task sums over the rows.
-            need_c = need_features or need(slots.weight)
-            grad_c = None
-            if need_c:
-                grad_c = grad_y.reshape(*lead, num_tasks, per_task, -1).sum(-2)  # ([E,] T, n_out)
-
-            def join(grad_rows: Tensor, grad_cols: Tensor) -> Tensor:
-                return _join_columns(grad_rows, grad_cols, task_at)
-
-            weight = row_weight_0
+            grad_c = grad_y.reshape(*lead, num_tasks, per_task, -1).sum(-2)  # ([E,] T, n_out)
         if buf is not None:
             if need(slots.weight, slots.up, slots.bias):
                 # ([E,] n_out, n_in + D + 1): W_SH, P_up and (from the ones column) b at once.
                 grad_fused = torch.matmul(grad_y.mT, buf)
                 grad_weight = grad_fused[..., :n_in]
-                if fold and need(slots.weight):
-                    grad_weight = join(grad_weight, torch.matmul(grad_c.mT, features))
-                accumulate(slots.weight, grad_weight)
                 accumulate(slots.up, grad_fused[..., n_in:-1])
                 accumulate(slots.bias, grad_fused[..., -1])
             # Two GEMMs rather than one against the fused weight: grad_h stays contiguous, so
             # the P_down term below accumulates into it in place.
             grad_td = torch.matmul(grad_y, params[slots.up])  # ([E,] B, D)
-            grad_h = torch.matmul(grad_y, weight) if need_grad_h else None
         else:
             if need(slots.bias):
                 accumulate(slots.bias, grad_y.sum(-2))
             if need(slots.weight):
                 grad_weight = torch.matmul(grad_y.mT, h)
-                if fold:
-                    grad_weight = join(grad_weight, torch.matmul(grad_c.mT, features))
-                accumulate(slots.weight, grad_weight)
-            grad_h = torch.matmul(grad_y, weight) if need_grad_h else None
             grad_td = grad_y
+        if need(slots.weight):
+            if fold:
+                grad_weight = _join_columns(grad_weight, torch.matmul(grad_c.mT, features), task_at)
+            accumulate(slots.weight, grad_weight)
+        grad_h = torch.matmul(grad_y, weight) if need_grad_h else None
         grad_td = grad_td.reshape(-1, per_task, d_out)
         xd_grouped = xd.reshape(-1, per_task, d_in)
+        flat_task_weight = task_weight.reshape(-1, d_in, d_out)
         grad_tb = None
         if need(slots.task_bias) or fold:
             grad_tb = grad_td.sum(-2)  # (lead T, d_out)
@@ -311,36 +305,26 @@ def _backward(
             accumulate(slots.task_weight, grad_tw.view(task_weight.shape))
         if need(slots.task_bias):
             accumulate(slots.task_bias, grad_tb.view(params[slots.task_bias].shape))
-        if fold:
-            _backward_task_features(
-                grads,
-                accumulate,
-                grad_c=grad_c,
-                grad_tb=grad_tb,
-                grad_td=grad_td,
-                h=h,
-                features=features,
-                weight=params[slots.weight],
-                down=params[slots.down],
-                row_down=down_0,
-                task_weight=task_weight,
-                slots=slots,
-                task_at=task_at,
-                need_down=need(slots.down),
-                need_features=need_features,
-                grad_h=grad_h,
+        if fold and (need(slots.down) or need(features_index)):
+            # u_j enters through b_j + u_j A_j: its gradient is task j's summed rows times A_j^T.
+            grad_u = torch.bmm(grad_tb.unsqueeze(-2), flat_task_weight.mT).view(
+                *lead, num_tasks, -1
             )
-            grad = grad_h
-            break
+            if need(features_index):
+                cols = slice(task_at, task_at + features.shape[-1])
+                grads[features_index] = torch.matmul(
+                    grad_c, params[slots.weight][..., cols]
+                ) + torch.matmul(grad_u, params[slots.down][..., cols])
         if not need_grad_h and not need(slots.down):
             break
-        grad_xd = torch.bmm(grad_td, task_weight.reshape(-1, d_in, d_out).mT).view(
-            *lead, batch, d_in
-        )
+        grad_xd = torch.bmm(grad_td, flat_task_weight.mT).view(*lead, batch, d_in)
         if slots.down >= 0:
-            down = params[slots.down]
+            down = row_down_0 if fold else params[slots.down]
             if need(slots.down):
-                accumulate(slots.down, torch.matmul(grad_xd.mT, h))
+                grad_down = torch.matmul(grad_xd.mT, h)
+                if fold:
+                    grad_down = _join_columns(grad_down, torch.matmul(grad_u.mT, features), task_at)
+                accumulate(slots.down, grad_down)
             if need_grad_h:
                 # The P_down gradient is added inside the GEMM (beta = 1), not in a pass of its
                 # own.
@@ -354,56 +338,6 @@ def _backward(
             break
         grad = grad_h
     return (grad if needs_input_grad else None), grads
-
-
-def _backward_task_features(
-    grads: list[Tensor | None],
-    accumulate: Any,
-    *,
-    grad_c: Tensor | None,
-    grad_tb: Tensor,
-    grad_td: Tensor,
-    h: Tensor,
-    features: Tensor,
-    weight: Tensor,
-    down: Tensor,
-    row_down: Tensor,
-    task_weight: Tensor,
-    slots: LayerSlots,
-    task_at: int,
-    need_down: bool,
-    need_features: bool,
-    grad_h: Tensor | None,
-) -> None:
-    """Layer 0's down projection, the row inputs and the task features (see :func:`_forward`).
-
-    ``grad_h`` (the row inputs' gradient) is completed in place; the projection's and the
-    features' gradients go to ``grads``.
-    """
-    *lead, num_tasks, width = features.shape
-    d_in, d_out = task_weight.shape[-2:]
-    flat_weight = task_weight.reshape(-1, d_in, d_out)
-    grad_u = None
-    if need_down or need_features:
-        # u_j enters through b_j + u_j A_j: its gradient is task j's summed rows times A_j^T.
-        grad_u = torch.bmm(grad_tb.unsqueeze(-2), flat_weight.mT).view(*lead, num_tasks, d_in)
-    if need_down or grad_h is not None:
-        grad_xd = torch.bmm(grad_td, flat_weight.mT).view(*h.shape[:-1], d_in)
-        if need_down:
-            grad_rows = torch.matmul(grad_xd.mT, h)
-            accumulate(
-                slots.down, _join_columns(grad_rows, torch.matmul(grad_u.mT, features), task_at)
-            )
-        if grad_h is not None:
-            if lead:
-                grad_h.baddbmm_(grad_xd, row_down)
-            else:
-                grad_h.addmm_(grad_xd, row_down)
-    if need_features:
-        cols = slice(task_at, task_at + width)
-        grad_features = torch.matmul(grad_c, weight[..., cols])
-        grad_features += torch.matmul(grad_u, down[..., cols])
-        grads[-1] = grad_features
 
 
 class _FusedGroupedPTSL(FusedFunction):
