@@ -61,20 +61,20 @@ PTSL_ARCHS = ("care_ptsl", "ptsl")
 CARE_ARCHS = ("care", "care_ptsl")
 
 
-def make_step(
-    name: str,
-    batch_size: int,
-    dispatch: str,
-    fused: bool = True,
-    fused_care: bool = True,
-    fold: bool = True,
-) -> Callable[[], None]:
+#: Variants of the grouped path: PTSL backbones with their plain autograd ops
+#: (``PTSLBackbone.fused``), CARE encoders with theirs (``CAREEncoder.fused``), and CARE's task
+#: encoding copied onto every row of a PTSL trunk's input (``fold_task_encoding``).
+GROUPED_VARIANTS = ("autograd", "ag-care", "unfolded")
+
+
+def make_step(name: str, batch_size: int, dispatch: str) -> Callable[[], None]:
     """A closure running one forward + backward of the preset's actor and twin critics.
 
-    ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``),
-    ``fused_care=False`` the CARE encoders (``CAREEncoder.fused``), ``fold=False`` copies CARE's
-    task encoding onto every row of a PTSL trunk's input (``fold_task_encoding``).
+    ``dispatch``: ``"grouped"``, ``"bucketed"``, ``"gather"``, or one of ``GROUPED_VARIANTS``.
     """
+    variant = dispatch if dispatch in GROUPED_VARIANTS else None
+    if variant is not None:
+        dispatch = "grouped"
     preset = PRESETS[name]
     actor, q1 = make_networks(
         arch=preset.arch,
@@ -90,11 +90,11 @@ def make_step(
         set_task_dispatch(net, "auto" if dispatch == "grouped" else dispatch)
         for module in net.modules():
             if isinstance(module, PTSLBackbone):
-                module.fused = fused
+                module.fused = variant != "autograd"
             elif isinstance(module, CAREEncoder):
-                module.fused = fused_care
+                module.fused = variant != "ag-care"
             elif isinstance(module, ActorNetwork | QNetwork):
-                module.fold_task_encoding = fold
+                module.fold_task_encoding = variant != "unfolded"
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(batch_size, preset.observation_dim, generator=gen)
     action = torch.rand(batch_size, ACTION_DIM, generator=gen) * 2 - 1
@@ -174,17 +174,7 @@ def main() -> None:
             if arch in PTSL_ARCHS:
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
-                # "autograd" / "ag-care": the grouped path without the PTSL / CARE fused function;
-                # "unfolded": without the task encoding taken once per task.
-                path = "grouped" if dispatch in ("autograd", "ag-care", "unfolded") else dispatch
-                configs[(bench, arch, dispatch)] = make_step(
-                    name,
-                    args.batch_size,
-                    path,
-                    fused=dispatch != "autograd",
-                    fused_care=dispatch != "ag-care",
-                    fold=dispatch != "unfolded",
-                )
+                configs[(bench, arch, dispatch)] = make_step(name, args.batch_size, dispatch)
     for step in configs.values():  # warm-up (allocator, first-call overheads)
         step()
         step()

@@ -67,8 +67,12 @@ AUTOGRAD_CARE_MODE = "ag-care"
 #: (``fold_task_encoding=False``).
 FOLD_FAMILIES = ("care_ptsl",)
 UNFOLDED_MODE = "unfolded"
-#: Modes timed against the eager baseline.
-EAGER_VARIANTS = ("eager", AUTOGRAD_MODE, AUTOGRAD_CARE_MODE, UNFOLDED_MODE)
+#: The eager variants, each timed for its families only and compared with the eager baseline.
+VARIANT_FAMILIES = {
+    AUTOGRAD_MODE: PTSL_FAMILIES,
+    AUTOGRAD_CARE_MODE: CARE_FAMILIES,
+    UNFOLDED_MODE: FOLD_FAMILIES,
+}
 
 
 @dataclass
@@ -136,28 +140,26 @@ def build_case(
     *,
     batch_size: int,
     device: torch.device,
-    compile: bool,
+    mode: str,
     order: str,
     grouped: bool,
-    fused: bool = True,
-    fused_care: bool = True,
-    fold: bool = True,
 ) -> _Case:
     """The preset's networks, loss, optimizers, target updater and update function.
 
-    ``fused=False`` runs PTSL backbones with their plain autograd ops (``PTSLBackbone.fused``),
-    ``fused_care=False`` the CARE encoders (``CAREEncoder.fused``), ``fold=False`` copies CARE's
-    task encoding onto every row of a PTSL trunk's input (``fold_task_encoding``).
+    ``mode``: ``"eager"``, ``"compiled"``, or one of the eager variants: PTSL backbones with
+    their plain autograd ops (``PTSLBackbone.fused``), the CARE encoders with theirs
+    (``CAREEncoder.fused``), or CARE's task encoding copied onto every row of a PTSL trunk's
+    input (``fold_task_encoding``).
     """
     spec = PRESETS[preset]
     actor, qvalue = build_preset(preset)
     for module in (*actor.modules(), *qvalue.modules()):
         if isinstance(module, PTSLBackbone):
-            module.fused = fused
+            module.fused = mode != AUTOGRAD_MODE
         elif isinstance(module, CAREEncoder):
-            module.fused = fused_care
+            module.fused = mode != AUTOGRAD_CARE_MODE
         elif isinstance(module, ActorNetwork | QNetwork):
-            module.fold_task_encoding = fold
+            module.fold_task_encoding = mode != UNFOLDED_MODE
     num_params = count_parameters(actor, qvalue, spec.num_tasks)["paper"]
     loss = MultiTaskSACLoss(
         actor.to(device),
@@ -172,21 +174,9 @@ def build_case(
         make_target_updater(loss, tau=0.005, tau_encoder=0.05),
         order=order,
         grouped=grouped,
-        compile=compile,
+        compile=mode == "compiled",
     )
     batch = make_batch(preset, batch_size, device)
-    if compile:
-        mode = "compiled"
-    else:
-        mode = (
-            AUTOGRAD_MODE
-            if not fused
-            else AUTOGRAD_CARE_MODE
-            if not fused_care
-            else UNFOLDED_MODE
-            if not fold
-            else "eager"
-        )
     return _Case(preset, mode, num_params, update, batch)
 
 
@@ -257,7 +247,7 @@ def ratio(
     """
     if case is None:
         return None
-    mode = "eager" if case.mode in EAGER_VARIANTS else case.mode
+    mode = "eager" if case.mode in VARIANT_FAMILIES else case.mode
     base = _find(cases, baseline, case.benchmark, mode)
     return None if base is None else _over(case, base, stat)
 
@@ -359,38 +349,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.manual_seed(0)
 
     presets = args.presets or default_presets(args.state)
-    # (compile, fused PTSL, fused CARE, folded task encoding) per timed variant.
-    modes = [(False, True, True, True)] + ([(True, True, True, True)] if args.compile else [])
-    if args.autograd_ptsl:
-        modes.append((False, False, True, True))
-    if args.autograd_care:
-        modes.append((False, True, False, True))
-    if args.unfolded:
-        modes.append((False, True, True, False))
+    modes = ["eager"] + ["compiled"] * args.compile
+    modes += [AUTOGRAD_MODE] * args.autograd_ptsl + [AUTOGRAD_CARE_MODE] * args.autograd_care
+    modes += [UNFOLDED_MODE] * args.unfolded
     print(
         f"device={device} threads={torch.get_num_threads()} batch={args.batch_size} "
         f"order={args.order} grouped={not args.no_grouped} clock={args.clock} "
         f"torch={torch.__version__}"
     )
     cases = []
-    for compile, fused, fused_care, fold in modes:
+    for mode in modes:
         for preset in presets:
-            if not fused and not preset.startswith(PTSL_FAMILIES):
-                continue
-            if not fused_care and not preset.startswith(CARE_FAMILIES):
-                continue
-            if not fold and not preset.startswith(FOLD_FAMILIES):
+            if mode in VARIANT_FAMILIES and not preset.startswith(VARIANT_FAMILIES[mode]):
                 continue
             case = build_case(
                 preset,
                 batch_size=args.batch_size,
                 device=device,
-                compile=compile,
+                mode=mode,
                 order=args.order,
                 grouped=not args.no_grouped,
-                fused=fused,
-                fused_care=fused_care,
-                fold=fold,
             )
             start = time.perf_counter()
             for _ in range(args.warmup):
