@@ -278,6 +278,16 @@ if __name__ == "__main__":
     pytest.main([__file__])
 
 
+def _spy_task_at(monkeypatch) -> list:
+    """The ``task_at`` of every call of the fused PTSL stack (None: not folded)."""
+    from ptsl_torchrl.modules import ptsl_fused
+
+    calls = []
+    forward = ptsl_fused._forward
+    monkeypatch.setattr(ptsl_fused, "_forward", lambda *a: calls.append(a[4]) or forward(*a))
+    return calls
+
+
 def _fold_flags(module: nn.Module, fold: bool) -> None:
     for sub in module.modules():
         if hasattr(sub, "fold_task_encoding"):
@@ -288,12 +298,9 @@ def _fold_flags(module: nn.Module, fold: bool) -> None:
 def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(monkeypatch):
     """CARE+PTSL with CARE's z taken once per task by the PTSL trunks (fold_task_encoding, the
     default) and copied onto every row: the same losses and gradients, in SACLoss."""
-    from ptsl_torchrl.modules import ptsl_fused
     from ptsl_torchrl.objectives import MultiTaskSACLoss
 
-    calls = []
-    forward = ptsl_fused._forward
-    monkeypatch.setattr(ptsl_fused, "_forward", lambda *a: calls.append(a[4]) or forward(*a))
+    calls = _spy_task_at(monkeypatch)
     monkeypatch.setattr(models, "FOLD_MIN_ROWS", 2 * T)  # fold this small batch too
     actor, qvalue = _build("care_ptsl")
     loss = MultiTaskSACLoss(
@@ -332,11 +339,7 @@ def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(monkeypatch)
 
 def test_small_batches_copy_the_task_encoding(monkeypatch):
     """Below FOLD_MIN_ROWS (acting with one env per task) z is copied onto the rows."""
-    from ptsl_torchrl.modules import ptsl_fused
-
-    calls = []
-    forward = ptsl_fused._forward
-    monkeypatch.setattr(ptsl_fused, "_forward", lambda *a: calls.append(a[4]) or forward(*a))
+    calls = _spy_task_at(monkeypatch)
     _, qvalue = _build("care_ptsl")
     rows = -(-models.FOLD_MIN_ROWS // T) * T  # the smallest grouped batch that folds
     with torch.no_grad(), task_grouped():
