@@ -23,10 +23,17 @@ benchmark.
     python benchmarks/module_throughput.py --autograd-ptsl   # + PTSL without its fused function
     python benchmarks/module_throughput.py --autograd-care   # + CARE without its fused function
     python benchmarks/module_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
+    python benchmarks/module_throughput.py --families care_ptsl   # the headline's two families only
 
 ``--clock cpu`` times with the process's CPU time instead of the wall clock: on a machine shared
 with other jobs it is far less disturbed by preemption (use it with ``--threads 1``; with more
-threads it also counts the threads' spin-waiting).
+threads it also counts the threads' spin-waiting). ``--memory-load`` runs a second process that
+copies a 64 MiB tensor in a loop for as long as the timing lasts: how much each architecture's
+step slows when another core takes memory bandwidth, as other jobs on a shared host do.
+``--families`` times only the families named, with MT-SAC at the same budget and CARE+PTSL
+(the headline's two) always among them: the fewer configurations a round holds, the closer in
+time each one runs to its baseline, and the less a change of outside load between the two
+moves their paired ratio.
 
 The last line is the headline, ``care_ptsl/mtsac ratio: <value>``: CARE+PTSL over MT-SAC at the
 same budget, grouped path, the larger of the MT10 and MT50 ratios.
@@ -35,10 +42,13 @@ same budget, grouped path, the larger of the MT10 and MT50 ratios.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import statistics
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 
@@ -115,6 +125,30 @@ def make_step(name: str, batch_size: int, dispatch: str) -> Callable[[], None]:
     return step
 
 
+#: The ``--memory-load`` process: one thread streaming 64 MiB copies, far beyond any cache.
+MEMORY_LOAD = (
+    "import torch; torch.set_num_threads(1); a = torch.ones(1 << 24); b = torch.empty_like(a)\n"
+    "while True: b.copy_(a)"
+)
+
+
+@contextlib.contextmanager
+def memory_load(enabled: bool) -> Iterator[None]:
+    """While open (if ``enabled``), a second process takes memory bandwidth."""
+    if not enabled:
+        yield
+        return
+    load = subprocess.Popen([sys.executable, "-c", MEMORY_LOAD])
+    try:
+        time.sleep(1.0)  # started and streaming before the first timed round
+        if load.poll() is not None:
+            raise RuntimeError(f"the --memory-load process exited with code {load.returncode}")
+        yield
+    finally:
+        load.kill()
+        load.wait()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batch-size", type=int, default=1280)
@@ -123,6 +157,13 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=5, help="steps per round and config")
     parser.add_argument("--quick", action="store_true", help="3 rounds of 3 steps")
     parser.add_argument("--benchmarks", nargs="+", default=["MT10", "MT50"])
+    parser.add_argument(
+        "--families",
+        nargs="+",
+        choices=FAMILIES,
+        default=list(FAMILIES),
+        help=f"preset families to time ({BASELINE} and care_ptsl are always timed)",
+    )
     parser.add_argument(
         "--observation", choices=["v1", "v3"], default="v1", help="paper (12-d) or v3 (39-d)"
     )
@@ -149,6 +190,11 @@ def main() -> None:
         "--clock", choices=["wall", "cpu"], default="wall", help="wall clock or process CPU time"
     )
     parser.add_argument(
+        "--memory-load",
+        action="store_true",
+        help="time while a second process streams memory copies (bandwidth contention)",
+    )
+    parser.add_argument(
         "--stat",
         choices=["min", "paired"],
         default="min",
@@ -160,9 +206,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     suffix = "" if args.observation == "v1" else "_v3"
 
+    families = [f for f in FAMILIES if f in {*args.families, BASELINE, "care_ptsl"}]
     configs: dict[tuple[str, str, str], Callable[[], None]] = {}
     for bench in args.benchmarks:
-        for arch in FAMILIES:
+        for arch in families:
             name = f"{arch}_{bench.lower()}{suffix}"
             dispatches = ["grouped"]
             if arch in PTSL_ARCHS and args.autograd_ptsl:
@@ -181,18 +228,21 @@ def main() -> None:
 
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     times: dict[tuple[str, str, str], list[float]] = {key: [] for key in configs}
-    for round_ in range(args.rounds):
-        # Every other round runs backwards: no configuration always follows the same one.
-        order = list(configs.items())
-        for key, step in order if round_ % 2 == 0 else order[::-1]:
-            start = clock()
-            for _ in range(args.iters):
-                step()
-            times[key].append((clock() - start) / args.iters * 1e3)
+    with memory_load(args.memory_load):
+        for round_ in range(args.rounds):
+            # Every other round runs backwards: no configuration always follows the same one.
+            order = list(configs.items())
+            for key, step in order if round_ % 2 == 0 else order[::-1]:
+                start = clock()
+                for _ in range(args.iters):
+                    step()
+                times[key].append((clock() - start) / args.iters * 1e3)
     ms = {key: min(values) for key, values in times.items()}
 
     def over(key: tuple[str, str, str], base: tuple[str, str, str]) -> float:
         # Fastest rounds, or (--stat paired) the median of the per-round ratios.
+        if base not in times:
+            return float("nan")
         if args.stat == "paired":
             return statistics.median(a / b for a, b in zip(times[key], times[base], strict=True))
         return ms[key] / ms[base]
@@ -201,8 +251,9 @@ def main() -> None:
 
     print(
         f"batch {args.batch_size}, {args.threads} threads, {args.rounds} rounds x {args.iters} "
-        f"steps, {args.clock} clock, {args.observation} presets, ratios: {args.stat}; forward + "
-        "backward of actor + twin critics"
+        f"steps, {args.clock} clock, {args.observation} presets, ratios: {args.stat}"
+        f"{', under memory load' if args.memory_load else ''}; forward + backward of actor + "
+        "twin critics"
     )
     print(
         f"{'benchmark':9s} {'preset':14s} {'task path':9s} {'ms/step':>8s} {'median':>8s} "
@@ -212,12 +263,13 @@ def main() -> None:
         budget = over((bench, arch, dispatch), (bench, BASELINE, "grouped"))
         paper = over((bench, arch, dispatch), (bench, "mtsac", "grouped"))
         mid = median[(bench, arch, dispatch)]
+        paper_text = "n/a" if paper != paper else f"{paper:.2f}"  # nan: mtsac not timed
         print(
             f"{bench:9s} {arch:14s} {dispatch:9s} {value:8.1f} {mid:8.1f} {budget:8.2f} "
-            f"{paper:8.2f}"
+            f"{paper_text:>8s}"
         )
     if "MT10" in args.benchmarks and "MT50" in args.benchmarks:
-        for arch in PTSL_ARCHS:
+        for arch in (a for a in PTSL_ARCHS if a in families):
             ratio = over(("MT50", arch, "grouped"), ("MT10", arch, "grouped"))
             print(f"{arch} MT50/MT10 ratio: {ratio:.2f}")
     headline = max(

@@ -50,7 +50,24 @@ def test_module_benchmark(capsys, monkeypatch):
     )
     out = capsys.readouterr().out
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out
-    assert "task encoding not folded" in out
+    assert "task encoding not folded" in out and "under memory load" not in out
+    assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+
+
+def test_module_benchmark_under_memory_load(capsys, monkeypatch):
+    argv = ["--batch-size", "20", "--rounds", "1", "--iters", "1", "--benchmarks", "MT10"]
+    _run(
+        "module_throughput",
+        [*argv, "--no-gather", "--memory-load", "--families", "care_ptsl"],
+        monkeypatch,
+    )
+    out = capsys.readouterr().out
+    assert "under memory load" in out
+    # Only the headline's two families, without the paper MT-SAC to compare with.
+    rows = [line.split() for line in out.splitlines() if line.startswith("MT10 ")]
+    assert {row[1] for row in rows} == {"mtsac_matched", "care_ptsl"}
+    assert all(row[-1] == "n/a" for row in rows)
+    assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 
