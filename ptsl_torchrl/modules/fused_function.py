@@ -118,7 +118,11 @@ class FusedFunction(torch.autograd.Function):
         size = info.batch_size
 
         def physical(t: Tensor, dim: int | None) -> Tensor:
-            t = t.expand(size, *t.shape) if dim is None else t.movedim(dim, 0)
+            # Stacked parameters (SACLoss's) come with the axis in front: no call for those.
+            if dim is None:
+                t = t.expand(size, *t.shape)
+            elif dim != 0:
+                t = t.movedim(dim, 0)
             return t.flatten(0, 1) if ensemble else t
 
         xs = physical(x, in_dims[2])

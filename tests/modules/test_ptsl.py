@@ -345,6 +345,38 @@ def test_fused_under_vmap_matches_autograd(batched_input, out_dim, monkeypatch):
         torch.testing.assert_close(got[2][name], want[2][name], msg=name)
 
 
+def test_fused_under_vmap_with_parameters_stacked_on_another_axis():
+    # The vmap rule moves each tensor's vmapped axis to the front, wherever it is.
+    nets = [_net(seed=s).double() for s in range(2)]
+    base = _net().double()
+    names = [name for name, _ in base.named_parameters()]
+    task_id = grouped_task_ids(2 * T, T)
+    x = torch.randn(2 * T, DIMS["in_dim"], dtype=torch.float64)
+    outputs = {}
+    for axis in (0, 1):
+        params = {
+            name: torch.stack([dict(n.named_parameters())[name] for n in nets], dim=axis)
+            .detach()
+            .requires_grad_()
+            for name in names
+        }
+        in_dims = ({name: axis if params[name].dim() > 1 else 0 for name in names}, None)
+
+        def call(p, x):
+            return functional_call(base, p, (x, task_id))
+
+        with task_grouped():
+            out = torch.vmap(call, in_dims=in_dims)(params, x)
+        out.square().sum().backward()
+        outputs[axis] = (
+            out.detach(),
+            {k: v.grad.movedim(in_dims[0][k], 0) for k, v in params.items()},
+        )
+    torch.testing.assert_close(outputs[1][0], outputs[0][0])
+    for name in names:
+        torch.testing.assert_close(outputs[1][1][name], outputs[0][1][name], msg=name)
+
+
 @pytest.mark.parametrize("ensemble", [False, True])
 def test_fused_without_grad_runs_the_stack_directly(ensemble, monkeypatch):
     # Acting and SACLoss's target values run with grad disabled: no autograd.Function there,
