@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import math
 import statistics
 import subprocess
 import sys
@@ -263,7 +264,7 @@ def main() -> None:
         budget = over((bench, arch, dispatch), (bench, BASELINE, "grouped"))
         paper = over((bench, arch, dispatch), (bench, "mtsac", "grouped"))
         mid = median[(bench, arch, dispatch)]
-        paper_text = "n/a" if paper != paper else f"{paper:.2f}"  # nan: mtsac not timed
+        paper_text = "n/a" if math.isnan(paper) else f"{paper:.2f}"  # mtsac not timed
         print(
             f"{bench:9s} {arch:14s} {dispatch:9s} {value:8.1f} {mid:8.1f} {budget:8.2f} "
             f"{paper_text:>8s}"
