@@ -36,7 +36,9 @@ time each one runs to its baseline, and the less a change of outside load betwee
 moves their paired ratio.
 
 The last line is the headline, ``care_ptsl/mtsac ratio: <value>``: CARE+PTSL over MT-SAC at the
-same budget, grouped path, the larger of the MT10 and MT50 ratios.
+same budget, grouped path, the larger of the MT10 and MT50 ratios. With ``--stat paired`` the
+lines before it give, per benchmark, the quartiles of that ratio over the rounds: how far a
+single round's ratio strays on the machine at hand.
 """
 
 from __future__ import annotations
@@ -248,6 +250,15 @@ def main() -> None:
             return statistics.median(a / b for a, b in zip(times[key], times[base], strict=True))
         return ms[key] / ms[base]
 
+    def spread(key: tuple[str, str, str], base: tuple[str, str, str]) -> str:
+        # How far the per-round ratios scatter: their quartiles, the range that half the
+        # rounds fall in (a median near a target says little if this range spans it).
+        ratios = [a / b for a, b in zip(times[key], times[base], strict=True)]
+        if len(ratios) < 2:
+            return f"{ratios[0]:.2f} (one round)"
+        q1, q2, q3 = statistics.quantiles(ratios, n=4, method="inclusive")
+        return f"p25 {q1:.2f}, median {q2:.2f}, p75 {q3:.2f} over {len(ratios)} rounds"
+
     median = {key: statistics.median(values) for key, values in times.items()}
 
     print(
@@ -277,6 +288,10 @@ def main() -> None:
         over((bench, "care_ptsl", "grouped"), (bench, BASELINE, "grouped"))
         for bench in args.benchmarks
     )
+    if args.stat == "paired":
+        for bench in args.benchmarks:
+            rounds = spread((bench, "care_ptsl", "grouped"), (bench, BASELINE, "grouped"))
+            print(f"care_ptsl/mtsac per-round ratios ({bench}): {rounds}")
     if args.autograd_ptsl:
         before = max(
             over((bench, "care_ptsl", "autograd"), (bench, BASELINE, "grouped"))

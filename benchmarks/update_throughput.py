@@ -17,6 +17,8 @@ steadier of the two when the load comes in bursts). The last line is the headlin
 
     care_ptsl/mtsac ratio: <MT10 eager ms of CARE+PTSL / ms of MT-SAC at the same budget>
 
+With ``--stat paired`` the line before it gives the quartiles of that ratio over the rounds.
+
 Examples::
 
     python benchmarks/update_throughput.py --quick --threads 2
@@ -258,6 +260,15 @@ def _find(cases: Sequence[_Case], family: str, benchmark: str, mode: str) -> _Ca
     )
 
 
+def spread(case: _Case, base: _Case) -> str:
+    """Quartiles of ``case``'s per-round ratios to ``base``: the range half the rounds fall in."""
+    ratios = [a / b for a, b in zip(case.times_ms, base.times_ms, strict=True)]
+    if len(ratios) < 2:
+        return f"{ratios[0]:.3f} (one round)"
+    q1, q2, q3 = statistics.quantiles(ratios, n=4, method="inclusive")
+    return f"p25 {q1:.3f}, median {q2:.3f}, p75 {q3:.3f} over {len(ratios)} rounds"
+
+
 def _fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
 
@@ -428,7 +439,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.unfolded:
         value = ratio(cases, _find(cases, "care_ptsl", "MT10", UNFOLDED_MODE), args.stat)
         print(f"care_ptsl/mtsac ratio (task encoding not folded): {_fmt(value)}")
-    value = ratio(cases, _find(cases, "care_ptsl", "MT10", "eager"), args.stat)
+    headline = _find(cases, "care_ptsl", "MT10", "eager")
+    base = _find(cases, BASELINE, "MT10", "eager")
+    if args.stat == "paired" and headline is not None and base is not None:
+        print(f"care_ptsl/mtsac per-round ratios: {spread(headline, base)}")
+    value = ratio(cases, headline, args.stat)
     print(f"care_ptsl/mtsac ratio: {_fmt(value)}")
     return 0
 

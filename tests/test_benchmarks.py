@@ -35,6 +35,9 @@ def test_update_benchmark_with_the_autograd_paths(capsys):
     out = capsys.readouterr().out
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out and "op self ms" in out
     assert "task encoding not folded" in out
+    # Two rounds: the quartiles of the headline's per-round ratios come right before it.
+    assert out.strip().splitlines()[-2].startswith("care_ptsl/mtsac per-round ratios: p25 ")
+    assert "over 2 rounds" in out.strip().splitlines()[-2]
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 
@@ -51,6 +54,7 @@ def test_module_benchmark(capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out
     assert "task encoding not folded" in out and "under memory load" not in out
+    assert "care_ptsl/mtsac per-round ratios (MT10): " in out and "(one round)" in out
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 
@@ -67,7 +71,7 @@ def test_module_benchmark_under_memory_load(capsys, monkeypatch):
     rows = [line.split() for line in out.splitlines() if line.startswith("MT10 ")]
     assert {row[1] for row in rows} == {"mtsac_matched", "care_ptsl"}
     assert all(row[-1] == "n/a" for row in rows)
-    assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+    assert "per-round ratios" not in out  # not paired: no quartiles
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 
