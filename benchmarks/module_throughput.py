@@ -24,6 +24,7 @@ benchmark.
     python benchmarks/module_throughput.py --autograd-care   # + CARE without its fused function
     python benchmarks/module_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
     python benchmarks/module_throughput.py --families care_ptsl   # the headline's two families only
+    python benchmarks/module_throughput.py --split-batch 50   # + fixed and per-row cost of each
 
 ``--clock cpu`` times with the process's CPU time instead of the wall clock: on a machine shared
 with other jobs it is far less disturbed by preemption (use it with ``--threads 1``; with more
@@ -33,7 +34,10 @@ step slows when another core takes memory bandwidth, as other jobs on a shared h
 ``--families`` times only the families named, with MT-SAC at the same budget and CARE+PTSL
 (the headline's two) always among them: the fewer configurations a round holds, the closer in
 time each one runs to its baseline, and the less a change of outside load between the two
-moves their paired ratio.
+moves their paired ratio. ``--split-batch N`` also times every grouped configuration at batch
+``N`` in the same rounds and splits its step into a fixed cost per step and a cost per row (a
+straight line through the two batch sizes): a ratio to MT-SAC made of fixed cost shrinks as
+the batch grows, one made of per-row work does not.
 
 The last line is the headline, ``care_ptsl/mtsac ratio: <value>``: CARE+PTSL over MT-SAC at the
 same budget, grouped path, the larger of the MT10 and MT50 ratios. With ``--stat paired`` the
@@ -152,6 +156,57 @@ def memory_load(enabled: bool) -> Iterator[None]:
         load.wait()
 
 
+def _median_ratio(values: list[float], bases: list[float]) -> float:
+    """Median of the per-round ratios, over the rounds whose base is positive (else NaN).
+
+    A round disturbed at one batch size can give a fit with a cost at or below zero: it has no
+    meaningful ratio, and is left out rather than divided by.
+    """
+    ratios = [a / b for a, b in zip(values, bases, strict=True) if b > 0]
+    return statistics.median(ratios) if ratios else math.nan
+
+
+def print_split(
+    times: dict[tuple[str, str, str], list[float]],
+    small_times: dict[tuple[str, str, str], list[float]],
+    batch: int,
+    small_batch: int,
+) -> None:
+    """Each grouped step as ``fixed + rows * per_row``, from its two batch sizes per round.
+
+    A ratio to MT-SAC that comes from the fixed part (Python, dispatch, per-op and per-tensor
+    bookkeeping, weight-sized copies) shrinks as the batch grows; one from the per-row part
+    (the work) does not. Medians over the rounds; ratios are the medians of per-round ratios.
+    """
+
+    def fits(key: tuple[str, str, str]) -> tuple[list[float], list[float]]:
+        per_row = [
+            (a - b) / (batch - small_batch)
+            for a, b in zip(times[key], small_times[key], strict=True)
+        ]
+        fixed = [b - small_batch * r for b, r in zip(small_times[key], per_row, strict=True)]
+        return fixed, per_row
+
+    print(
+        f"split from batches {small_batch} and {batch} (medians over rounds): "
+        "step = fixed + rows x per-row"
+    )
+    print(
+        f"{'benchmark':9s} {'preset':14s} {'fixed ms':>9s} {'us/row':>8s} "
+        f"{'fixed / budget':>15s} {'per-row / budget':>17s}"
+    )
+    for key in small_times:
+        bench, arch, _ = key
+        fixed, per_row = fits(key)
+        base_fixed, base_row = fits((bench, BASELINE, "grouped"))
+        fixed_ratio = _median_ratio(fixed, base_fixed)
+        row_ratio = _median_ratio(per_row, base_row)
+        print(
+            f"{bench:9s} {arch:14s} {statistics.median(fixed):9.2f} "
+            f"{statistics.median(per_row) * 1e3:8.2f} {fixed_ratio:15.2f} {row_ratio:17.2f}"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batch-size", type=int, default=1280)
@@ -198,12 +253,26 @@ def main() -> None:
         help="time while a second process streams memory copies (bandwidth contention)",
     )
     parser.add_argument(
+        "--split-batch",
+        type=int,
+        default=None,
+        metavar="N",
+        help="also time the grouped configs at batch N (in the same rounds) and split each "
+        "step into a fixed cost per step and a cost per row; N a multiple of the task count "
+        "(10, 50) keeps the grouped path",
+    )
+    parser.add_argument(
         "--stat",
         choices=["min", "paired"],
         default="min",
         help="ratios of the fastest rounds, or the median of the per-round ratios",
     )
     args = parser.parse_args()
+    if args.split_batch is not None and not 0 < args.split_batch < args.batch_size:
+        parser.error(
+            f"--split-batch must be between 1 and --batch-size - 1 ({args.batch_size - 1}), "
+            f"got {args.split_batch}"
+        )
     if args.quick:
         args.rounds, args.iters = 3, 3
     torch.set_num_threads(args.threads)
@@ -211,6 +280,7 @@ def main() -> None:
 
     families = [f for f in FAMILIES if f in {*args.families, BASELINE, "care_ptsl"}]
     configs: dict[tuple[str, str, str], Callable[[], None]] = {}
+    small: dict[tuple[str, str, str], Callable[[], None]] = {}  # --split-batch, grouped only
     for bench in args.benchmarks:
         for arch in families:
             name = f"{arch}_{bench.lower()}{suffix}"
@@ -225,21 +295,26 @@ def main() -> None:
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
                 configs[(bench, arch, dispatch)] = make_step(name, args.batch_size, dispatch)
-    for step in configs.values():  # warm-up (allocator, first-call overheads)
+            if args.split_batch is not None:
+                small[(bench, arch, "grouped")] = make_step(name, args.split_batch, "grouped")
+    for step in (*configs.values(), *small.values()):  # warm-up (allocator, first calls)
         step()
         step()
 
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     times: dict[tuple[str, str, str], list[float]] = {key: [] for key in configs}
+    small_times: dict[tuple[str, str, str], list[float]] = {key: [] for key in small}
+    # One list of every timed step: (its times, the step), so that both batch sizes interleave.
+    timed = [(times[key], step) for key, step in configs.items()]
+    timed += [(small_times[key], step) for key, step in small.items()]
     with memory_load(args.memory_load):
         for round_ in range(args.rounds):
             # Every other round runs backwards: no configuration always follows the same one.
-            order = list(configs.items())
-            for key, step in order if round_ % 2 == 0 else order[::-1]:
+            for record, step in timed if round_ % 2 == 0 else timed[::-1]:
                 start = clock()
                 for _ in range(args.iters):
                     step()
-                times[key].append((clock() - start) / args.iters * 1e3)
+                record.append((clock() - start) / args.iters * 1e3)
     ms = {key: min(values) for key, values in times.items()}
 
     def over(key: tuple[str, str, str], base: tuple[str, str, str]) -> float:
@@ -280,6 +355,8 @@ def main() -> None:
             f"{bench:9s} {arch:14s} {dispatch:9s} {value:8.1f} {mid:8.1f} {budget:8.2f} "
             f"{paper_text:>8s}"
         )
+    if small:
+        print_split(times, small_times, args.batch_size, args.split_batch)
     if "MT10" in args.benchmarks and "MT50" in args.benchmarks:
         for arch in (a for a in PTSL_ARCHS if a in families):
             ratio = over(("MT50", arch, "grouped"), ("MT10", arch, "grouped"))

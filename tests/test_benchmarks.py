@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -75,6 +76,29 @@ def test_module_benchmark_under_memory_load(capsys, monkeypatch):
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 
+def test_module_benchmark_splits_fixed_and_per_row_costs(capsys, monkeypatch):
+    argv = ["--batch-size", "20", "--split-batch", "10", "--rounds", "2", "--iters", "1"]
+    _run(
+        "module_throughput", [*argv, "--benchmarks", "MT10", "--families", "care_ptsl"], monkeypatch
+    )
+    out = capsys.readouterr().out
+    assert "split from batches 10 and 20" in out
+    split = out.split("split from batches", 1)[1].splitlines()
+    rows = [line.split() for line in split if line.startswith("MT10 ")]
+    assert [row[1] for row in rows] == ["mtsac_matched", "care_ptsl"]
+    assert all(len(row) == 6 for row in rows)
+    # The baseline against itself, unless a disturbed round left no positive fit to divide by.
+    assert all(value in ("1.00", "nan") for value in rows[0][-2:])
+    assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+
+
+@pytest.mark.parametrize("split", ["0", "20", "40"])
+def test_module_benchmark_rejects_a_split_batch_out_of_range(split, monkeypatch, capsys):
+    with pytest.raises(SystemExit):
+        _run("module_throughput", ["--batch-size", "20", "--split-batch", split], monkeypatch)
+    assert "--split-batch must be between 1 and --batch-size - 1 (19)" in capsys.readouterr().err
+
+
 def test_fused_backbone_benchmark(capsys, monkeypatch):
     _run(
         "ptsl_fused_throughput",
@@ -95,3 +119,9 @@ def test_gemm_alignment_benchmark(capsys, monkeypatch):
     _run("gemm_alignment", ["--batch-size", "16", "--rounds", "1", "--iters", "1"], monkeypatch)
     out = capsys.readouterr().out
     assert "mtsac_matched_mt10" in out and "care_ptsl_mt10" in out
+
+
+def test_split_ratios_leave_out_rounds_without_a_positive_base():
+    module = _load("module_throughput")
+    assert module._median_ratio([2.0, 3.0, 5.0], [1.0, 0.0, -1.0]) == 2.0
+    assert math.isnan(module._median_ratio([1.0], [0.0]))
