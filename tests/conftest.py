@@ -19,3 +19,19 @@ def mt10_fixed_env():
     env = make_metaworld_env("MT10", goals="fixed", max_episode_steps=5, seed=1)
     yield env
     env.close()
+
+
+@pytest.fixture
+def fused_ptsl_task_at(monkeypatch):
+    """The ``task_at`` of every call of the fused PTSL stack, in order (None: not folded)."""
+    from ptsl_torchrl.modules import ptsl_fused
+
+    calls = []
+    forward = ptsl_fused._forward
+
+    def spy(*args):
+        calls.append(args[4] if len(args) > 4 else None)
+        return forward(*args)
+
+    monkeypatch.setattr(ptsl_fused, "_forward", spy)
+    return calls

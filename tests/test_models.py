@@ -274,20 +274,6 @@ def test_networks_compile(arch):
             torch.testing.assert_close(got_q, q(obs, action, task_id), rtol=1e-5, atol=1e-5)
 
 
-if __name__ == "__main__":
-    pytest.main([__file__])
-
-
-def _spy_task_at(monkeypatch) -> list:
-    """The ``task_at`` of every call of the fused PTSL stack (None: not folded)."""
-    from ptsl_torchrl.modules import ptsl_fused
-
-    calls = []
-    forward = ptsl_fused._forward
-    monkeypatch.setattr(ptsl_fused, "_forward", lambda *a: calls.append(a[4]) or forward(*a))
-    return calls
-
-
 def _fold_flags(module: nn.Module, fold: bool) -> None:
     for sub in module.modules():
         if hasattr(sub, "fold_task_encoding"):
@@ -295,12 +281,14 @@ def _fold_flags(module: nn.Module, fold: bool) -> None:
 
 
 @pytest.mark.filterwarnings(TARGET_WARNING)
-def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(monkeypatch):
+def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(
+    monkeypatch, fused_ptsl_task_at
+):
     """CARE+PTSL with CARE's z taken once per task by the PTSL trunks (fold_task_encoding, the
     default) and copied onto every row: the same losses and gradients, in SACLoss."""
     from ptsl_torchrl.objectives import MultiTaskSACLoss
 
-    calls = _spy_task_at(monkeypatch)
+    calls = fused_ptsl_task_at
     monkeypatch.setattr(models, "FOLD_MIN_ROWS", 2 * T)  # fold this small batch too
     actor, qvalue = _build("care_ptsl")
     loss = MultiTaskSACLoss(
@@ -337,9 +325,9 @@ def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(monkeypatch)
         torch.testing.assert_close(got_grads[name], want_grads[name], msg=name)
 
 
-def test_small_batches_copy_the_task_encoding(monkeypatch):
+def test_small_batches_copy_the_task_encoding(fused_ptsl_task_at):
     """Below FOLD_MIN_ROWS (acting with one env per task) z is copied onto the rows."""
-    calls = _spy_task_at(monkeypatch)
+    calls = fused_ptsl_task_at
     _, qvalue = _build("care_ptsl")
     rows = -(-models.FOLD_MIN_ROWS // T) * T  # the smallest grouped batch that folds
     with torch.no_grad(), task_grouped():
@@ -347,3 +335,7 @@ def test_small_batches_copy_the_task_encoding(monkeypatch):
         assert calls == [None]
         qvalue(_sac_batch(rows, grouped=True))
         assert calls[1:] == [50]  # z starts after CARE's 50 state features
+
+
+if __name__ == "__main__":
+    pytest.main([__file__])

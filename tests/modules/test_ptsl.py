@@ -473,18 +473,6 @@ FOLD_LAYOUTS = {
 FEATURES = 6  # d_z: the input's other 34 columns are per row
 
 
-def _spy_task_at(monkeypatch):
-    """The ``task_at`` of every call of the fused stack."""
-    from ptsl_torchrl.modules import ptsl_fused
-
-    calls = []
-    forward = ptsl_fused._forward
-    monkeypatch.setattr(
-        ptsl_fused, "_forward", lambda *a: calls.append(a[4] if len(a) > 4 else None) or forward(*a)
-    )
-    return calls
-
-
 def _with_features(x, z, task_id, at):
     """The full input: ``z[task_id]`` inserted at column ``at`` of ``x``."""
     return torch.cat([x[..., :at], z[task_id], x[..., at:]], dim=-1)
@@ -537,9 +525,9 @@ class _Inserted(nn.Module):
 
 @pytest.mark.parametrize("at", [0, 10, 34])
 @pytest.mark.parametrize("layout", sorted(FOLD_LAYOUTS))
-def test_task_features_fold_into_the_first_layer(layout, at, monkeypatch):
+def test_task_features_fold_into_the_first_layer(layout, at, fused_ptsl_task_at):
     """Per-task input columns given once per task: the network of the full input, exactly."""
-    calls = _spy_task_at(monkeypatch)
+    calls = fused_ptsl_task_at
     net = _net(**FOLD_LAYOUTS[layout]).double()
     batch = 3 * T
     x = torch.randn(batch, net.in_dim - FEATURES, dtype=torch.float64)
@@ -554,10 +542,10 @@ def test_task_features_fold_into_the_first_layer(layout, at, monkeypatch):
 
 
 @pytest.mark.parametrize("fused", [True, False])
-def test_task_features_fold_under_vmap(fused, monkeypatch):
+def test_task_features_fold_under_vmap(fused, fused_ptsl_task_at):
     """SACLoss's twin critics: stacked parameters and per-member features, one batched call
     (``fused=False``: the rows get their copies, under vmap too)."""
-    calls = _spy_task_at(monkeypatch)
+    calls = fused_ptsl_task_at
     nets = [_net(seed=s, out_dim=1).double() for s in range(2)]
     params, buffers = stack_module_state(nets)
     base = _net(out_dim=1, fused=fused).double()
@@ -582,8 +570,8 @@ def test_task_features_fold_under_vmap(fused, monkeypatch):
         torch.testing.assert_close(got, want)
 
 
-def test_task_features_without_grad(monkeypatch):
-    calls = _spy_task_at(monkeypatch)
+def test_task_features_without_grad(fused_ptsl_task_at):
+    calls = fused_ptsl_task_at
     net = _net()
     x, z = torch.randn(2 * T, net.in_dim - FEATURES), torch.randn(T, FEATURES)
     task_id = grouped_task_ids(2 * T, T)
@@ -605,8 +593,10 @@ def test_task_features_without_grad(monkeypatch):
         ({}, 2 * T, "gather"),
     ],
 )
-def test_task_features_elsewhere_copy_them_onto_the_rows(overrides, batch, dispatch, monkeypatch):
-    calls = _spy_task_at(monkeypatch)
+def test_task_features_elsewhere_copy_them_onto_the_rows(
+    overrides, batch, dispatch, fused_ptsl_task_at
+):
+    calls = fused_ptsl_task_at
     net = _net(**overrides).double()
     if dispatch is not None:
         net.task_dispatch = dispatch
