@@ -2,7 +2,9 @@
 
 One step is: actor network on ``(observation, task_id)`` and two independently initialised Q
 networks on ``(observation, action, task_id)``, summed and back-propagated, at the SAC batch size
-(1280). Ids are task-balanced (the ``grouped_task_ids`` layout) and run inside
+(1280). The two Q networks run as SACLoss runs its twin critics, one ``torch.vmap`` call over
+their stacked parameters; ``--critics separate`` calls them one after the other instead (each
+network then pays its per-call cost on its own). Ids are task-balanced (the ``grouped_task_ids`` layout) and run inside
 ``task_grouped()``, as the training recipe does. PTSL architectures are also timed on random ids
 (the ``bucketed`` path) and with the authors' per-sample weight gather (``gather``), with
 ``--autograd-ptsl`` on grouped ids without the backbone's fused function (``autograd``), and
@@ -25,6 +27,7 @@ benchmark.
     python benchmarks/module_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
     python benchmarks/module_throughput.py --families care_ptsl   # the headline's two families only
     python benchmarks/module_throughput.py --split-batch 50   # + fixed and per-row cost of each
+    python benchmarks/module_throughput.py --critics separate   # two critic calls, no vmap
 
 ``--clock cpu`` times with the process's CPU time instead of the wall clock: on a machine shared
 with other jobs it is far less disturbed by preemption (use it with ``--threads 1``; with more
@@ -58,6 +61,7 @@ import time
 from collections.abc import Callable, Iterator
 
 import torch
+from tensordict import TensorDict
 
 from ptsl_torchrl.models import ActorNetwork, QNetwork, init_weights_, make_networks
 from ptsl_torchrl.modules import (
@@ -83,11 +87,52 @@ CARE_ARCHS = ("care", "care_ptsl")
 #: encoding copied onto every row of a PTSL trunk's input (``fold_task_encoding``).
 GROUPED_VARIANTS = ("autograd", "ag-care", "unfolded")
 
+#: How a step runs the twin critics: one vmapped call over their stacked parameters (SACLoss's
+#: way, the default) or two calls one after the other.
+CRITICS = ("vmap", "separate")
 
-def make_step(name: str, batch_size: int, dispatch: str) -> Callable[[], None]:
+
+def twin_critics(
+    q1: torch.nn.Module, q2: torch.nn.Module, critics: str
+) -> tuple[Callable[..., torch.Tensor], list[torch.Tensor]]:
+    """The summed outputs of two Q networks, and the leaf tensors their gradients reach.
+
+    ``"vmap"``: as SACLoss runs its critics, one ``torch.vmap`` call over the two networks'
+    stacked parameters, swapped into ``q1`` by tensordict's ``to_module``; the stacked tensors
+    are the leaves, as the loss's ``qvalue_network_params`` are in training. ``"separate"``: one
+    call per network, whose own parameters are the leaves.
+    """
+    if critics not in CRITICS:
+        raise ValueError(f"critics must be one of {CRITICS}, got {critics!r}")
+    if critics == "separate":
+        leaves = [p for net in (q1, q2) for p in net.parameters() if p.requires_grad]
+
+        def separate(*inputs: torch.Tensor) -> torch.Tensor:
+            return q1(*inputs).sum() + q2(*inputs).sum()
+
+        return separate, leaves
+
+    stacked = TensorDict.from_modules(q1, q2, as_module=True)
+
+    def one_q(weights: TensorDict, *inputs: torch.Tensor) -> torch.Tensor:
+        with weights.to_module(q1):
+            return q1(*inputs)
+
+    ensemble = torch.vmap(one_q, (0, None, None, None))
+
+    def vmapped(*inputs: torch.Tensor) -> torch.Tensor:
+        return ensemble(stacked, *inputs).sum()
+
+    return vmapped, [p for p in stacked.values(True, True) if p.requires_grad]
+
+
+def make_step(
+    name: str, batch_size: int, dispatch: str, critics: str = "vmap"
+) -> Callable[[], None]:
     """A closure running one forward + backward of the preset's actor and twin critics.
 
     ``dispatch``: ``"grouped"``, ``"bucketed"``, ``"gather"``, or one of ``GROUPED_VARIANTS``.
+    ``critics``: how the twin critics run (``twin_critics``).
     """
     variant = dispatch if dispatch in GROUPED_VARIANTS else None
     if variant is not None:
@@ -119,14 +164,14 @@ def make_step(name: str, batch_size: int, dispatch: str) -> Callable[[], None]:
         task_id = grouped_task_ids(batch_size, preset.num_tasks)
     else:
         task_id = torch.randint(preset.num_tasks, (batch_size,), generator=gen)
-    params = [p for net in nets for p in net.parameters() if p.requires_grad]
+    twin_q, params = twin_critics(q1, q2, critics)
+    params = [p for p in actor.parameters() if p.requires_grad] + params
 
     def step() -> None:
         for p in params:
             p.grad = None
         with task_grouped(dispatch == "grouped"):
-            out = actor(obs, task_id).sum() + q1(obs, action, task_id).sum()
-            out = out + q2(obs, action, task_id).sum()
+            out = actor(obs, task_id).sum() + twin_q(obs, action, task_id)
         out.backward()
 
     return step
@@ -245,6 +290,13 @@ def main() -> None:
         "the trunks' input (fold_task_encoding=False)",
     )
     parser.add_argument(
+        "--critics",
+        choices=CRITICS,
+        default="vmap",
+        help="twin critics as one vmapped call over stacked parameters (as SACLoss runs them) "
+        "or as two calls one after the other",
+    )
+    parser.add_argument(
         "--clock", choices=["wall", "cpu"], default="wall", help="wall clock or process CPU time"
     )
     parser.add_argument(
@@ -294,9 +346,13 @@ def main() -> None:
             if arch in PTSL_ARCHS:
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
-                configs[(bench, arch, dispatch)] = make_step(name, args.batch_size, dispatch)
+                configs[(bench, arch, dispatch)] = make_step(
+                    name, args.batch_size, dispatch, args.critics
+                )
             if args.split_batch is not None:
-                small[(bench, arch, "grouped")] = make_step(name, args.split_batch, "grouped")
+                small[(bench, arch, "grouped")] = make_step(
+                    name, args.split_batch, "grouped", args.critics
+                )
     for step in (*configs.values(), *small.values()):  # warm-up (allocator, first calls)
         step()
         step()
@@ -340,7 +396,7 @@ def main() -> None:
         f"batch {args.batch_size}, {args.threads} threads, {args.rounds} rounds x {args.iters} "
         f"steps, {args.clock} clock, {args.observation} presets, ratios: {args.stat}"
         f"{', under memory load' if args.memory_load else ''}; forward + backward of actor + "
-        "twin critics"
+        f"twin critics ({args.critics})"
     )
     print(
         f"{'benchmark':9s} {'preset':14s} {'task path':9s} {'ms/step':>8s} {'median':>8s} "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import math
 import sys
@@ -9,6 +10,7 @@ from pathlib import Path
 from types import ModuleType
 
 import pytest
+import torch
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -57,6 +59,63 @@ def test_module_benchmark(capsys, monkeypatch):
     assert "task encoding not folded" in out and "under memory load" not in out
     assert "care_ptsl/mtsac per-round ratios (MT10): " in out and "(one round)" in out
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+
+
+def test_module_benchmark_with_separate_critics(capsys, monkeypatch):
+    argv = ["--batch-size", "20", "--rounds", "1", "--iters", "1", "--benchmarks", "MT10"]
+    argv += ["--families", "care_ptsl", "--no-gather", "--critics", "separate"]
+    _run("module_throughput", argv, monkeypatch)
+    out = capsys.readouterr().out
+    assert "twin critics (separate)" in out
+    assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+
+
+@pytest.mark.parametrize("preset", ["mtsac_matched_mt10", "care_ptsl_mt10"])
+def test_vmapped_twin_critics_match_two_separate_calls(preset):
+    """The benchmark's vmapped critics compute what two calls do: outputs and gradients."""
+    module = _load("module_throughput")
+    from ptsl_torchrl.models import init_weights_, make_networks
+    from ptsl_torchrl.modules import grouped_task_ids, task_grouped
+    from ptsl_torchrl.modules.task_embeddings import metaworld_task_names
+    from ptsl_torchrl.params import ACTION_DIM, PRESETS
+
+    torch.manual_seed(0)
+    spec = PRESETS[preset]
+    _, q1 = make_networks(
+        arch=spec.arch,
+        num_tasks=spec.num_tasks,
+        observation_dim=spec.observation_dim,
+        action_dim=ACTION_DIM,
+        task_names=metaworld_task_names(spec.benchmark),
+        **spec.arch_kwargs,
+    )
+    q2 = init_weights_(copy.deepcopy(q1))
+    with torch.no_grad():  # non-zero task branches, so that every part gets a gradient
+        for p in (*q1.parameters(), *q2.parameters()):
+            p.add_(0.01 * torch.randn_like(p))
+    obs = torch.randn(20, spec.observation_dim)
+    action = torch.rand(20, ACTION_DIM) * 2 - 1
+    task_id = grouped_task_ids(20, spec.num_tasks)
+    results = {}
+    for critics in module.CRITICS:
+        twin_q, leaves = module.twin_critics(q1, q2, critics)
+        with task_grouped():
+            out = twin_q(obs, action, task_id)
+        out.backward()
+        results[critics] = (out.detach(), leaves)
+    (vmapped, stacked), (separate, own) = results["vmap"], results["separate"]
+    torch.testing.assert_close(vmapped, separate)
+    half = len(own) // 2
+    assert len(stacked) == half
+    for leaf, p1, p2 in zip(stacked, own[:half], own[half:], strict=True):
+        torch.testing.assert_close(leaf.grad, torch.stack([p1.grad, p2.grad]))
+
+
+def test_twin_critics_reject_an_unknown_mode():
+    module = _load("module_throughput")
+    q = torch.nn.Linear(2, 1)
+    with pytest.raises(ValueError, match="critics must be one of"):
+        module.twin_critics(q, q, "loop")
 
 
 def test_module_benchmark_under_memory_load(capsys, monkeypatch):
