@@ -1,16 +1,17 @@
 """Forward + backward time of actor + twin critics for every architecture's presets.
 
 One step is: actor network on ``(observation, task_id)`` and two independently initialised Q
-networks on ``(observation, action, task_id)``, summed and back-propagated, at the SAC batch size
-(1280). The two Q networks run as SACLoss runs its twin critics, one ``torch.vmap`` call over
-their stacked parameters; ``--critics separate`` calls them one after the other instead (each
-network then pays its per-call cost on its own). Ids are task-balanced (the ``grouped_task_ids`` layout) and run inside
-``task_grouped()``, as the training recipe does. PTSL architectures are also timed on random ids
-(the ``bucketed`` path) and with the authors' per-sample weight gather (``gather``), with
-``--autograd-ptsl`` on grouped ids without the backbone's fused function (``autograd``), and
-CARE architectures with ``--autograd-care`` without the encoder's fused function (``ag-care``),
-and CARE+PTSL with ``--unfolded`` with CARE's task encoding copied onto every row of the PTSL
-trunks' input instead of taken once per task (``unfolded``; ``fold_task_encoding=False``).
+networks on ``(observation, action, task_id)``, summed and back-propagated, at the SAC batch
+size (1280). The two Q networks run as SACLoss runs its twin critics, one ``torch.vmap`` call
+over their stacked parameters; ``--critics separate`` calls them one after the other instead
+(each network then pays its per-call cost on its own). Ids are task-balanced (the
+``grouped_task_ids`` layout) and run inside ``task_grouped()``, as the training recipe does.
+PTSL architectures are also timed on random ids (the ``bucketed`` path) and with the authors'
+per-sample weight gather (``gather``), with ``--autograd-ptsl`` on grouped ids without the
+backbone's fused function (``autograd``), and CARE architectures with ``--autograd-care``
+without the encoder's fused function (``ag-care``), and CARE+PTSL with ``--unfolded`` with
+CARE's task encoding copied onto every row of the PTSL trunks' input instead of taken once per
+task (``unfolded``; ``fold_task_encoding=False``).
 
 Rounds interleave all configurations (every other round in reverse order) so that machine
 noise hits them alike and none always runs after the same neighbour; the best round of
@@ -126,6 +127,20 @@ def twin_critics(
     return vmapped, [p for p in stacked.values(True, True) if p.requires_grad]
 
 
+def preset_networks(name: str) -> tuple[torch.nn.Module, torch.nn.Module, torch.nn.Module]:
+    """A preset's plain actor network and two independently initialised Q networks."""
+    preset = PRESETS[name]
+    actor, q1 = make_networks(
+        arch=preset.arch,
+        num_tasks=preset.num_tasks,
+        observation_dim=preset.observation_dim,
+        action_dim=ACTION_DIM,
+        task_names=metaworld_task_names(preset.benchmark),
+        **preset.arch_kwargs,
+    )
+    return actor, q1, init_weights_(copy.deepcopy(q1))
+
+
 def make_step(
     name: str, batch_size: int, dispatch: str, critics: str = "vmap"
 ) -> Callable[[], None]:
@@ -138,16 +153,7 @@ def make_step(
     if variant is not None:
         dispatch = "grouped"
     preset = PRESETS[name]
-    actor, q1 = make_networks(
-        arch=preset.arch,
-        num_tasks=preset.num_tasks,
-        observation_dim=preset.observation_dim,
-        action_dim=ACTION_DIM,
-        task_names=metaworld_task_names(preset.benchmark),
-        **preset.arch_kwargs,
-    )
-    q2 = init_weights_(copy.deepcopy(q1))
-    nets = (actor, q1, q2)
+    nets = actor, q1, q2 = preset_networks(name)
     for net in nets:
         set_task_dispatch(net, "auto" if dispatch == "grouped" else dispatch)
         for module in net.modules():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import importlib.util
 import math
 import sys
@@ -74,22 +73,12 @@ def test_module_benchmark_with_separate_critics(capsys, monkeypatch):
 def test_vmapped_twin_critics_match_two_separate_calls(preset):
     """The benchmark's vmapped critics compute what two calls do: outputs and gradients."""
     module = _load("module_throughput")
-    from ptsl_torchrl.models import init_weights_, make_networks
     from ptsl_torchrl.modules import grouped_task_ids, task_grouped
-    from ptsl_torchrl.modules.task_embeddings import metaworld_task_names
     from ptsl_torchrl.params import ACTION_DIM, PRESETS
 
     torch.manual_seed(0)
     spec = PRESETS[preset]
-    _, q1 = make_networks(
-        arch=spec.arch,
-        num_tasks=spec.num_tasks,
-        observation_dim=spec.observation_dim,
-        action_dim=ACTION_DIM,
-        task_names=metaworld_task_names(spec.benchmark),
-        **spec.arch_kwargs,
-    )
-    q2 = init_weights_(copy.deepcopy(q1))
+    _, q1, q2 = module.preset_networks(preset)
     with torch.no_grad():  # non-zero task branches, so that every part gets a gradient
         for p in (*q1.parameters(), *q2.parameters()):
             p.add_(0.01 * torch.randn_like(p))
