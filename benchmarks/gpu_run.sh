@@ -3,14 +3,17 @@
 #   1. install the package (offline from a wheel folder when the machine has no network);
 #   2. time one full SAC update per architecture, eager (fused PTSL and CARE, their plain
 #      autograd ops, CARE+PTSL with z copied onto the rows) and torch.compile'd;
-#   3. train CARE+PTSL on MT10 (paper protocol) for as many steps as fit in TRAIN_SECONDS;
-#   4. write the logs and the results report (curve PNG, markdown, JSON) under $OUT.
+#   3. time the module step (forward + backward of actor + twin critics) per architecture,
+#      with the critics vmapped as SACLoss runs them, and split into fixed and per-row cost;
+#   4. train CARE+PTSL on MT10 (paper protocol) for as many steps as fit in TRAIN_SECONDS;
+#   5. write the logs and the results report (curve PNG, markdown, JSON) under $OUT.
 #
 #   OUT=gpu_out bash benchmarks/gpu_run.sh
 #   # a machine without network: fetch the wheels first on one that has it (see below), then
 #   WHEELS=.whl OUT=gpu_out bash benchmarks/gpu_run.sh
 #   # CPU dry run with a tiny budget:
 #   DEVICE=cpu TRAIN_SECONDS=20 BENCH_ARGS="--quick --presets mtsac_mt10_v3" \
+#     MODULE_ARGS="--quick --benchmarks MT10 --families care_ptsl --batch-size 100" \
 #     ENV_STRATEGY=sync OUT=/tmp/gpu_dry bash benchmarks/gpu_run.sh
 #
 # Wheels for a Python 3.12 machine that already has torch (all deps but torch):
@@ -27,6 +30,7 @@ TRAIN_SECONDS=${TRAIN_SECONDS:-300}
 ENV_STRATEGY=${ENV_STRATEGY:-async}
 COMPILE=${COMPILE:-true}
 BENCH_ARGS=${BENCH_ARGS:---quick --autograd-ptsl --autograd-care --unfolded --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
+MODULE_ARGS=${MODULE_ARGS:---quick --no-gather --split-batch 50 --autograd-ptsl --autograd-care --unfolded}
 PY=${PY:-python3}
 mkdir -p "$OUT"
 start=$(date +%s)
@@ -57,7 +61,16 @@ compile_flag=""
   > "$OUT/update_throughput.txt" 2>&1 || log "update benchmark failed (see update_throughput.txt)"
 log "update timing: $(tail -n 1 "$OUT/update_throughput.txt")"
 
-# ---- 3. train CARE+PTSL, MT10, paper protocol, within the time budget
+# ---- 3. module step timing, critics vmapped (SACLoss's way) and called one after the other
+"$PY" benchmarks/module_throughput.py --device "$DEVICE" $MODULE_ARGS \
+  > "$OUT/module_throughput.txt" 2>&1 || log "module benchmark failed (see module_throughput.txt)"
+log "module timing: $(tail -n 1 "$OUT/module_throughput.txt")"
+"$PY" benchmarks/module_throughput.py --device "$DEVICE" $MODULE_ARGS --critics separate \
+  > "$OUT/module_throughput_separate.txt" 2>&1 \
+  || log "module benchmark failed (see module_throughput_separate.txt)"
+log "module timing, separate critics: $(tail -n 1 "$OUT/module_throughput_separate.txt")"
+
+# ---- 4. train CARE+PTSL, MT10, paper protocol, within the time budget
 "$PY" recipes/train.py +experiment=care_ptsl_mt10_paper seed=1 "device=$DEVICE" \
   "env.vector_strategy=$ENV_STRATEGY" "algo.compile=$COMPILE" "time_budget_s=$TRAIN_SECONDS" \
   eval_every=3000 checkpoint_every=3000 logger=wandb progress=false \
@@ -65,7 +78,7 @@ log "update timing: $(tail -n 1 "$OUT/update_throughput.txt")"
   || log "training failed (see train.log)"
 log "training: $(tail -n 1 "$OUT/train.log")"
 
-# ---- 4. report
+# ---- 5. report
 "$PY" recipes/report.py "$OUT/runs" --out "$OUT/report" > "$OUT/report.log" 2>&1 \
   || log "report failed (see report.log)"
 log "done: $OUT/report/report.md"

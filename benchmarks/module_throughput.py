@@ -29,6 +29,7 @@ benchmark.
     python benchmarks/module_throughput.py --families care_ptsl   # the headline's two families only
     python benchmarks/module_throughput.py --split-batch 50   # + fixed and per-row cost of each
     python benchmarks/module_throughput.py --critics separate   # two critic calls, no vmap
+    python benchmarks/module_throughput.py --device cuda --quick   # on a GPU
 
 ``--clock cpu`` times with the process's CPU time instead of the wall clock: on a machine shared
 with other jobs it is far less disturbed by preemption (use it with ``--threads 1``; with more
@@ -142,7 +143,11 @@ def preset_networks(name: str) -> tuple[torch.nn.Module, torch.nn.Module, torch.
 
 
 def make_step(
-    name: str, batch_size: int, dispatch: str, critics: str = "vmap"
+    name: str,
+    batch_size: int,
+    dispatch: str,
+    critics: str = "vmap",
+    device: torch.device | str = "cpu",
 ) -> Callable[[], None]:
     """A closure running one forward + backward of the preset's actor and twin critics.
 
@@ -153,7 +158,7 @@ def make_step(
     if variant is not None:
         dispatch = "grouped"
     preset = PRESETS[name]
-    nets = actor, q1, q2 = preset_networks(name)
+    nets = actor, q1, q2 = tuple(net.to(device) for net in preset_networks(name))
     for net in nets:
         set_task_dispatch(net, "auto" if dispatch == "grouped" else dispatch)
         for module in net.modules():
@@ -164,12 +169,12 @@ def make_step(
             elif isinstance(module, ActorNetwork | QNetwork):
                 module.fold_task_encoding = variant != "unfolded"
     gen = torch.Generator().manual_seed(0)
-    obs = torch.randn(batch_size, preset.observation_dim, generator=gen)
-    action = torch.rand(batch_size, ACTION_DIM, generator=gen) * 2 - 1
+    obs = torch.randn(batch_size, preset.observation_dim, generator=gen).to(device)
+    action = (torch.rand(batch_size, ACTION_DIM, generator=gen) * 2 - 1).to(device)
     if dispatch == "grouped":
-        task_id = grouped_task_ids(batch_size, preset.num_tasks)
+        task_id = grouped_task_ids(batch_size, preset.num_tasks, device=device)
     else:
-        task_id = torch.randint(preset.num_tasks, (batch_size,), generator=gen)
+        task_id = torch.randint(preset.num_tasks, (batch_size,), generator=gen).to(device)
     twin_q, params = twin_critics(q1, q2, critics)
     params = [p for p in actor.parameters() if p.requires_grad] + params
 
@@ -303,6 +308,11 @@ def main() -> None:
         "or as two calls one after the other",
     )
     parser.add_argument(
+        "--device",
+        default="cuda" if torch.cuda.is_available() else "cpu",
+        help="where the networks run (timed with a synchronisation at both ends of a round)",
+    )
+    parser.add_argument(
         "--clock", choices=["wall", "cpu"], default="wall", help="wall clock or process CPU time"
     )
     parser.add_argument(
@@ -331,6 +341,9 @@ def main() -> None:
             f"--split-batch must be between 1 and --batch-size - 1 ({args.batch_size - 1}), "
             f"got {args.split_batch}"
         )
+    device = torch.device(args.device)
+    if args.clock == "cpu" and device.type != "cpu":
+        parser.error("--clock cpu measures host CPU time; use it with --device cpu")
     if args.quick:
         args.rounds, args.iters = 3, 3
     torch.set_num_threads(args.threads)
@@ -353,17 +366,23 @@ def main() -> None:
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
                 configs[(bench, arch, dispatch)] = make_step(
-                    name, args.batch_size, dispatch, args.critics
+                    name, args.batch_size, dispatch, args.critics, device
                 )
             if args.split_batch is not None:
                 small[(bench, arch, "grouped")] = make_step(
-                    name, args.split_batch, "grouped", args.critics
+                    name, args.split_batch, "grouped", args.critics, device
                 )
     for step in (*configs.values(), *small.values()):  # warm-up (allocator, first calls)
         step()
         step()
 
     clock = time.perf_counter if args.clock == "wall" else time.process_time
+
+    def sync() -> None:
+        # Kernels run asynchronously on a GPU: a round ends when its last one has.
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
     times: dict[tuple[str, str, str], list[float]] = {key: [] for key in configs}
     small_times: dict[tuple[str, str, str], list[float]] = {key: [] for key in small}
     # One list of every timed step: (its times, the step), so that both batch sizes interleave.
@@ -373,9 +392,11 @@ def main() -> None:
         for round_ in range(args.rounds):
             # Every other round runs backwards: no configuration always follows the same one.
             for record, step in timed if round_ % 2 == 0 else timed[::-1]:
+                sync()
                 start = clock()
                 for _ in range(args.iters):
                     step()
+                sync()
                 record.append((clock() - start) / args.iters * 1e3)
     ms = {key: min(values) for key, values in times.items()}
 
@@ -401,8 +422,8 @@ def main() -> None:
     print(
         f"batch {args.batch_size}, {args.threads} threads, {args.rounds} rounds x {args.iters} "
         f"steps, {args.clock} clock, {args.observation} presets, ratios: {args.stat}"
-        f"{', under memory load' if args.memory_load else ''}; forward + backward of actor + "
-        f"twin critics ({args.critics})"
+        f"{', under memory load' if args.memory_load else ''}, {device}; forward + backward of "
+        f"actor + twin critics ({args.critics})"
     )
     print(
         f"{'benchmark':9s} {'preset':14s} {'task path':9s} {'ms/step':>8s} {'median':>8s} "

@@ -57,6 +57,7 @@ def test_module_benchmark(capsys, monkeypatch):
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out
     assert "task encoding not folded" in out and "under memory load" not in out
     assert "care_ptsl/mtsac per-round ratios (MT10): " in out and "(one round)" in out
+    assert ", cpu; forward + backward of actor + twin critics (vmap)" in out
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
 
 
@@ -138,6 +139,13 @@ def test_module_benchmark_splits_fixed_and_per_row_costs(capsys, monkeypatch):
     # The baseline against itself, unless a disturbed round left no positive fit to divide by.
     assert all(value in ("1.00", "nan") for value in rows[0][-2:])
     assert out.strip().splitlines()[-1].startswith("care_ptsl/mtsac ratio: ")
+
+
+def test_module_benchmark_refuses_the_cpu_clock_on_a_gpu(monkeypatch, capsys):
+    # Refused while parsing, before any network is built: no GPU is needed to check it.
+    with pytest.raises(SystemExit):
+        _run("module_throughput", ["--device", "cuda", "--clock", "cpu"], monkeypatch)
+    assert "--clock cpu measures host CPU time" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("split", ["0", "20", "40"])
