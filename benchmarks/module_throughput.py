@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import math
 import statistics
 import subprocess
@@ -65,7 +64,7 @@ from collections.abc import Callable, Iterator
 import torch
 from tensordict import TensorDict
 
-from ptsl_torchrl.models import ActorNetwork, QNetwork, init_weights_, make_networks
+from ptsl_torchrl.models import ActorNetwork, QNetwork, make_networks, make_qvalue_nets
 from ptsl_torchrl.modules import (
     CAREEncoder,
     PTSLBackbone,
@@ -116,14 +115,14 @@ def twin_critics(
 
     stacked = TensorDict.from_modules(q1, q2, as_module=True)
 
-    def one_q(weights: TensorDict, *inputs: torch.Tensor) -> torch.Tensor:
+    def one_q(weights: TensorDict, inputs: tuple[torch.Tensor, ...]) -> torch.Tensor:
         with weights.to_module(q1):
             return q1(*inputs)
 
-    ensemble = torch.vmap(one_q, (0, None, None, None))
+    ensemble = torch.vmap(one_q, (0, None))  # the inputs are shared by both critics
 
     def vmapped(*inputs: torch.Tensor) -> torch.Tensor:
-        return ensemble(stacked, *inputs).sum()
+        return ensemble(stacked, inputs).sum()
 
     return vmapped, [p for p in stacked.values(True, True) if p.requires_grad]
 
@@ -139,7 +138,7 @@ def preset_networks(name: str) -> tuple[torch.nn.Module, torch.nn.Module, torch.
         task_names=metaworld_task_names(preset.benchmark),
         **preset.arch_kwargs,
     )
-    return actor, q1, init_weights_(copy.deepcopy(q1))
+    return actor, *make_qvalue_nets(q1)
 
 
 def make_step(
