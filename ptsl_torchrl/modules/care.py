@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from ptsl_torchrl.modules.care_fused import CARELayout, fused_grouped_care
+from ptsl_torchrl.modules.fused_function import fused_applies
 from ptsl_torchrl.modules.layers import BatchedLinear, check_positive, make_mlp, xavier_init_
 from ptsl_torchrl.modules.ptsl import (
     TASK_DISPATCHES,
@@ -349,7 +350,7 @@ class CAREEncoder(nn.Module):
         self, observation: Tensor, *, split: bool
     ) -> Tensor | tuple[Tensor, Tensor] | None:
         """The fused function on a grouped batch (see ``fused``); None where it cannot run."""
-        if not self.fused or torch.compiler.is_compiling():
+        if not self.fused or torch.compiler.is_compiling() or not fused_applies():
             return None
         fused = self._fused_layout()
         if fused is None:

@@ -14,7 +14,48 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-__all__ = ["FusedCall", "FusedFunction"]
+try:  # functorch's interpreter-stack primitives, which its own autograd.Function vmap uses
+    from torch._C._functorch import (
+        CVmapInterpreterPtr,
+        TransformType,
+        _add_batch_dim,
+        _unwrap_batched,
+        get_interpreter_stack,
+        peek_interpreter_stack,
+        pop_dynamic_layer_stack,
+        push_dynamic_layer_stack,
+    )
+
+    _PRIMITIVES = True
+except ImportError:  # pragma: no cover - a torch without them
+    _PRIMITIVES = False
+
+#: Whether ``_dispatch`` takes the direct route under vmap (else torch's own handler).
+DIRECT_VMAP = _PRIMITIVES
+
+__all__ = ["FusedCall", "FusedFunction", "fused_applies"]
+
+
+def fused_applies() -> bool:
+    """Whether a fused function can run under the functorch transforms now active.
+
+    Not under a gradient transform stacked on a vmap (``vmap(torch.func.grad(f))``, per-sample
+    gradients): that transform's backward gets the vmapped (logical) tensors, while the
+    intermediates were saved by the batched forward below it, with the ensemble axis. Callers
+    take their autograd ops there. Any other stack (none, vmaps, grad, ``grad(vmap(f))``) is
+    fine.
+    """
+    if not torch._C._are_functorch_transforms_active():
+        return True
+    if not _PRIMITIVES:  # the stack cannot be read: only the plain calls
+        return False
+    seen_vmap = False
+    for interpreter in get_interpreter_stack():  # bottom to top
+        if interpreter.key() == TransformType.Vmap:
+            seen_vmap = True
+        elif seen_vmap:
+            return False
+    return True
 
 
 class FusedCall:
@@ -67,7 +108,7 @@ class FusedFunction(torch.autograd.Function):
     @classmethod
     def call(cls, x: Tensor, params: list[Tensor], *static: Any) -> Tensor | tuple[Tensor, ...]:
         """Apply the function to ``x`` with ``params``; ``static`` is passed on to both halves."""
-        return cls.apply(FusedCall(cls, static), False, x, *params)
+        return _dispatch(FusedCall(cls, static), False, x, params)
 
     @staticmethod
     def forward(
@@ -113,28 +154,86 @@ class FusedFunction(torch.autograd.Function):
         x: Tensor,
         *params: Tensor,
     ) -> tuple[Any, Any]:
-        # The vmapped axis becomes (part of) the ensemble axis: the same batched kernels run
-        # on the stacked weights instead of one call per ensemble member.
-        size = info.batch_size
+        # torch's own route under vmap (when _dispatch cannot take the direct one).
+        return _batched(info.batch_size, in_dims[2:], call, ensemble, x, params)
 
-        def physical(t: Tensor, dim: int | None) -> Tensor:
-            # Stacked parameters (SACLoss's) come with the axis in front: no call for those.
-            if dim is None:
-                t = t.expand(size, *t.shape)
-            elif dim != 0:
-                t = t.movedim(dim, 0)
-            return t.flatten(0, 1) if ensemble else t
 
-        xs = physical(x, in_dims[2])
-        ps = [physical(p, d) for p, d in zip(params, in_dims[3:], strict=True)]
-        out = call.function.apply(call, True, xs, *ps)
-        if isinstance(out, tuple):
-            if ensemble:
-                out = tuple(o.unflatten(0, (size, -1)) for o in out)
-            return out, (0,) * len(out)
+def _batched(
+    size: int,
+    in_dims: tuple[int | None, ...],
+    call: FusedCall,
+    ensemble: bool,
+    x: Tensor,
+    params: tuple[Tensor, ...] | list[Tensor],
+) -> tuple[Any, Any]:
+    """The vmap rule: ``x`` and ``params`` are unwrapped, ``in_dims`` their vmapped axes.
+
+    The vmapped axis becomes (part of) the ensemble axis: the same batched kernels run on the
+    stacked weights instead of one call per ensemble member.
+    """
+
+    def physical(t: Tensor, dim: int | None) -> Tensor:
+        # Stacked parameters (SACLoss's) come with the axis in front: no call for those.
+        if dim is None:
+            t = t.expand(size, *t.shape)
+        elif dim != 0:
+            t = t.movedim(dim, 0)
+        return t.flatten(0, 1) if ensemble else t
+
+    xs = physical(x, in_dims[0])
+    ps = [physical(p, d) for p, d in zip(params, in_dims[1:], strict=True)]
+    out = _dispatch(call, True, xs, ps)
+    if isinstance(out, tuple):
         if ensemble:
-            out = out.unflatten(0, (size, -1))
-        return out, 0
+            out = tuple(o.unflatten(0, (size, -1)) for o in out)
+        return out, (0,) * len(out)
+    if ensemble:
+        out = out.unflatten(0, (size, -1))
+    return out, 0
+
+
+def _dispatch(
+    call: FusedCall, ensemble: bool, x: Tensor, params: list[Tensor]
+) -> Tensor | tuple[Tensor, ...]:
+    """``apply``, or under ``torch.vmap`` the vmap rule run directly on the unwrapped tensors.
+
+    torch routes an ``autograd.Function`` under vmap through a generic handler that walks the
+    arguments and the outputs with pytree several times: a few hundred microseconds per call
+    for a network's forty-odd parameters, as much as the whole forward of a small batch, on
+    every critic call of SACLoss. Here the same steps are taken once per tensor: unwrap each
+    at the vmap level, run the rule one level down (where ``apply`` records the graph on the
+    stacked tensors), wrap the outputs. Any other transform on top (``torch.func.grad``) goes
+    through ``apply`` and torch's handlers. With grad disabled and no transform left, nothing
+    is recorded and the stack runs without the function.
+    """
+    function = call.function
+    if not torch._C._are_functorch_transforms_active():
+        if not torch.is_grad_enabled():
+            # No graph to record (acting, SACLoss's target values): the stack runs directly.
+            return function.run(x, list(params), *call.static)[0]
+        return function.apply(call, ensemble, x, *params)
+    if not DIRECT_VMAP:
+        return function.apply(call, ensemble, x, *params)
+    interpreter = peek_interpreter_stack()
+    if interpreter.key() != TransformType.Vmap:
+        return function.apply(call, ensemble, x, *params)
+    level = interpreter.level()
+    x, x_dim = _unwrap_batched(x, level)
+    unwrapped = [_unwrap_batched(p, level) for p in params]
+    params = [t for t, _ in unwrapped]
+    dims = (x_dim, *(d for _, d in unwrapped))
+    layer = pop_dynamic_layer_stack()  # one level down, as torch's handler does
+    try:
+        if all(d is None for d in dims):
+            # Nothing batched at this level: the call belongs to the levels below.
+            return _dispatch(call, ensemble, x, params)
+        size = CVmapInterpreterPtr(interpreter).batchSize()
+        out, out_dims = _batched(size, dims, call, ensemble, x, params)
+    finally:
+        push_dynamic_layer_stack(layer)
+    if isinstance(out, tuple):
+        return tuple(_add_batch_dim(o, d, level) for o, d in zip(out, out_dims, strict=True))
+    return _add_batch_dim(out, out_dims, level)
 
 
 # ``autograd.Function.apply`` binds its arguments to ``forward``'s signature on every call (to

@@ -61,6 +61,7 @@ from typing import Literal, get_args
 import torch
 from torch import Tensor, nn
 
+from ptsl_torchrl.modules.fused_function import fused_applies
 from ptsl_torchrl.modules.ptsl_fused import LayerSlots, fused_grouped_ptsl
 
 __all__ = [
@@ -591,6 +592,7 @@ class PTSLBackbone(nn.Module):
             and batch > 0
             and batch % self.num_tasks == 0
             and not torch.compiler.is_compiling()
+            and fused_applies()
         )
 
     def _projection(self, key: str | None) -> nn.Module | None:

@@ -373,6 +373,30 @@ def test_fused_under_torch_func_grad(mt10_embeddings):
         torch.testing.assert_close(grads[True][name], grads[False][name], msg=name)
 
 
+@pytest.mark.parametrize("transforms", ["grad_of_vmap", "vmap_of_grad"])
+def test_fused_under_vmap_and_torch_func_grad(mt10_embeddings, transforms):
+    # Per-member gradients of an ensemble, with the gradient transform outside or inside the
+    # vmap; inside, the encoder takes its autograd ops (see fused_applies).
+    encs = [_random_encoder(mt10_embeddings, s) for s in (10, 11)]
+    params, buffers = stack_module_state(encs)
+    obs = torch.randn(2 * T, OBS, dtype=torch.float64)
+    task_id = grouped_task_ids(2 * T, T)
+
+    def loss(p, b):
+        with task_grouped():
+            return functional_call(encs[0], (p, b), (obs, task_id)).square().sum()
+
+    grads = {}
+    for fused in (True, False):
+        encs[0].fused = fused
+        if transforms == "grad_of_vmap":
+            grads[fused] = torch.func.grad(lambda p: torch.vmap(loss)(p, buffers).sum())(params)
+        else:
+            grads[fused] = torch.vmap(torch.func.grad(loss))(params, buffers)
+    for name in params:
+        torch.testing.assert_close(grads[True][name], grads[False][name], msg=name)
+
+
 def test_fused_without_grad_runs_directly(mt10_embeddings, monkeypatch):
     from ptsl_torchrl.modules import care_fused
 

@@ -299,12 +299,16 @@ def test_fused_computes_only_the_gradients_asked_for():
     torch.testing.assert_close(got[1], want[1])
 
 
+@pytest.mark.parametrize("route", ["direct", "torch"])
 @pytest.mark.parametrize("out_dim", [3, 1])
 @pytest.mark.parametrize("batched_input", [False, True])
-def test_fused_under_vmap_matches_autograd(batched_input, out_dim, monkeypatch):
-    # SACLoss's twin critics: stacked parameters, shared (or per-critic) input.
-    from ptsl_torchrl.modules import ptsl_fused
+def test_fused_under_vmap_matches_autograd(batched_input, out_dim, route, monkeypatch):
+    # SACLoss's twin critics: stacked parameters, shared (or per-critic) input. ``"torch"``:
+    # through torch's generic autograd.Function handler, as where the direct route is missing.
+    from ptsl_torchrl.modules import fused_function, ptsl_fused
 
+    if route == "torch":
+        monkeypatch.setattr(fused_function, "DIRECT_VMAP", False)
     ensembles = []
     forward = ptsl_fused._forward
 
@@ -345,6 +349,61 @@ def test_fused_under_vmap_matches_autograd(batched_input, out_dim, monkeypatch):
         torch.testing.assert_close(got[2][name], want[2][name], msg=name)
 
 
+def test_fused_under_vmap_applies_the_function_once_on_the_stacked_tensors(monkeypatch):
+    # The direct route: no call of the function on the vmapped tensors (torch's handler makes
+    # one, which re-enters through the rule), one on the unwrapped, stacked ones.
+    from ptsl_torchrl.modules import ptsl_fused
+
+    applied = []
+    apply = ptsl_fused._FusedGroupedPTSL.apply
+    monkeypatch.setattr(
+        ptsl_fused._FusedGroupedPTSL, "apply", lambda *a: applied.append(a[1]) or apply(*a)
+    )
+    nets = [_net(seed=s) for s in range(2)]
+    params, buffers = stack_module_state(nets)
+    x = torch.randn(2 * T, DIMS["in_dim"])
+    task_id = grouped_task_ids(2 * T, T)
+
+    def call(p, b):
+        return functional_call(nets[0], (p, b), (x, task_id))
+
+    with task_grouped():
+        out = torch.vmap(call)(params, buffers)
+    out.sum().backward()
+    assert applied == [True]
+    assert all(p.grad is not None for p in params.values())
+
+
+@pytest.mark.parametrize("transforms", ["vmap_of_vmap", "grad_of_vmap", "vmap_of_grad"])
+def test_fused_under_composed_transforms(transforms):
+    # Nested vmaps fold into one ensemble axis; torch.func.grad above or below a vmap goes
+    # through torch's handler at its own level and the direct route at the vmap's.
+    nets = [_net(seed=s).double() for s in range(6)]
+    base = _net().double()
+    params, buffers = stack_module_state(nets)
+    task_id = grouped_task_ids(2 * T, T)
+    x = torch.randn(2 * T, DIMS["in_dim"], dtype=torch.float64)
+
+    def one(p, b):
+        return functional_call(base, (p, b), (x, task_id)).square().sum()
+
+    def run() -> object:
+        with task_grouped():
+            if transforms == "vmap_of_vmap":
+                p = {k: v.unflatten(0, (2, 3)) for k, v in params.items()}
+                b = {k: v.unflatten(0, (2, 3)) for k, v in buffers.items()}
+                return torch.vmap(torch.vmap(one))(p, b)
+            if transforms == "grad_of_vmap":
+                return torch.func.grad(lambda p: torch.vmap(one)(p, buffers).sum())(params)
+            return torch.vmap(torch.func.grad(one))(params, buffers)
+
+    results = {}
+    for fused in (True, False):
+        base.fused = fused
+        results[fused] = run()
+    torch.testing.assert_close(results[True], results[False])
+
+
 def test_fused_under_vmap_with_parameters_stacked_on_another_axis():
     # The vmap rule moves each tensor's vmapped axis to the front, wherever it is.
     nets = [_net(seed=s).double() for s in range(2)]
@@ -380,7 +439,7 @@ def test_fused_under_vmap_with_parameters_stacked_on_another_axis():
 @pytest.mark.parametrize("ensemble", [False, True])
 def test_fused_without_grad_runs_the_stack_directly(ensemble, monkeypatch):
     # Acting and SACLoss's target values run with grad disabled: no autograd.Function there,
-    # except under vmap, whose batching rule the function provides.
+    # under vmap either (its rule runs the batched stack directly, with nothing to record).
     from ptsl_torchrl.modules import ptsl_fused
 
     applied = []
@@ -407,8 +466,7 @@ def test_fused_without_grad_runs_the_stack_directly(ensemble, monkeypatch):
                 outputs[fused] = nets[0](x, task_id)
     torch.testing.assert_close(outputs[True], outputs[False])
     assert not outputs[True].requires_grad
-    # Under vmap: one batched call of the function (its rule re-enters with ensemble=True).
-    assert applied == ([False, True] if ensemble else [])
+    assert applied == []
 
 
 def test_fused_falls_back_where_it_does_not_apply():
