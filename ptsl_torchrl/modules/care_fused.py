@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from ptsl_torchrl.modules.fused_function import FusedFunction
+from ptsl_torchrl.modules.fused_function import FusedFunction, mm
 
 __all__ = ["CARELayout", "fused_grouped_care"]
 
@@ -92,10 +92,10 @@ def _chain_backward(
             after = inputs[i + 1] if i + 1 < len(chain) else output
             grad = torch.ops.aten.threshold_backward(grad, after, 0)
         x = inputs[i]
-        grads[w] = torch.matmul(grad.mT, x)
+        grads[w] = mm(grad.mT, x)
         grads[b] = grad.sum(-2)
         if i > 0 or need_input_grad:
-            grad = torch.matmul(grad, params[w])
+            grad = mm(grad, params[w])
     return grad if need_input_grad else None
 
 
@@ -140,8 +140,8 @@ def _forward(
         obs_aug.view(-1, per_task, obs_dim + 1), w_in_t.view(-1, obs_dim + 1, k * h)
     ).relu_()  # (lead T, P, K h) = [w_k ReLU(s W_k + b_k)]_k
     hw = hw.view(*lead, batch, k * h)
-    e = torch.matmul(hw, w_out.flatten(-3, -2))  # (*lead, B, f)
-    e_bias = torch.matmul(w, b_out)  # (*lead, T, f): the mixed output bias, per task
+    e = mm(hw, w_out.flatten(-3, -2))  # (*lead, B, f)
+    e_bias = mm(w, b_out)  # (*lead, T, f): the mixed output bias, per task
     saved["hw"], saved["obs_aug"], saved["w_aug"] = hw, obs_aug, w_aug
     if split:
         e.view(*lead, num_tasks, per_task, f).add_(e_bias.unsqueeze(-2))
@@ -195,16 +195,16 @@ def _backward(
     grad_obs = None
     if not layout.detach_state_encoding and grad_e is not None:
         if need(*layout.expert_out):
-            grads[layout.expert_out[0]] = torch.matmul(hw.mT, grad_e_rows).view(w_out.shape)
+            grads[layout.expert_out[0]] = mm(hw.mT, grad_e_rows).view(w_out.shape)
         grad_e_bias = grad_e.sum(-2)  # (*lead, T, f)
-        grad_w = torch.matmul(grad_e_bias, b_out.mT)  # (*lead, T, K)
+        grad_w = mm(grad_e_bias, b_out.mT)  # (*lead, T, K)
         if need(layout.expert_out[1]):
-            grads[layout.expert_out[1]] = torch.matmul(w.mT, grad_e_bias)
+            grads[layout.expert_out[1]] = mm(w.mT, grad_e_bias)
         att_trains = need(*layout.attention_params) or (
             not layout.detach_task_encoding_in_attention and z_trains
         )
         if need(*layout.expert_in) or att_trains or needs_obs_grad:
-            grad_pre = torch.matmul(grad_e_rows, w_out.flatten(-3, -2).mT)  # (*lead, B, K h)
+            grad_pre = mm(grad_e_rows, w_out.flatten(-3, -2).mT)  # (*lead, B, K h)
             grad_pre = torch.ops.aten.threshold_backward.grad_input(
                 grad_pre, hw, 0, grad_input=grad_pre
             ).view(-1, per_task, k * h)

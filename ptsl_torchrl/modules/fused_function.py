@@ -33,7 +33,16 @@ except ImportError:  # pragma: no cover - a torch without them
 #: Whether ``_dispatch`` takes the direct route under vmap (else torch's own handler).
 DIRECT_VMAP = _PRIMITIVES
 
-__all__ = ["FusedCall", "FusedFunction", "fused_applies"]
+__all__ = ["FusedCall", "FusedFunction", "fused_applies", "mm"]
+
+
+def mm(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` for two matrices or two stacks of them (the ensemble axis): ``mm`` or ``bmm``.
+
+    ``torch.matmul`` reaches the same kernels through a broadcast (``expand``, ``reshape``,
+    ``view``): a few dispatches more per call, on every product of the fused stacks.
+    """
+    return torch.mm(a, b) if a.dim() == 2 else torch.bmm(a, b)
 
 
 def fused_applies() -> bool:

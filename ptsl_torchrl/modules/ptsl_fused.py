@@ -36,7 +36,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from ptsl_torchrl.modules.fused_function import FusedFunction
+from ptsl_torchrl.modules.fused_function import FusedFunction, mm
 
 __all__ = ["LayerSlots", "fused_grouped_ptsl"]
 
@@ -133,17 +133,17 @@ def _forward(
             weight_parts, weight_z = _split_columns(weight, task_at, width)
             down_parts, down_z = _split_columns(params[slots.down], task_at, width)
             row_down = _cat_columns(down_parts)
-            shared_terms = torch.matmul(features, weight_z.mT)  # ([E,] T, n_out): c
-            projected = torch.matmul(features, down_z.mT)  # ([E,] T, D): u
+            shared_terms = mm(features, weight_z.mT)  # ([E,] T, n_out): c
+            projected = mm(features, down_z.mT)  # ([E,] T, D): u
             task_bias = torch.baddbmm(
                 task_bias.reshape(-1, 1, d_out),
                 projected.reshape(-1, 1, d_in),
                 task_weight.reshape(-1, d_in, d_out),
             )  # b_j + u_j A_j
-            xd = torch.matmul(h, row_down.mT)
+            xd = mm(h, row_down.mT)
             saved.append(xd)
         elif slots.down >= 0:
-            xd = torch.matmul(h, params[slots.down].mT)  # ([E,] B, D)
+            xd = mm(h, params[slots.down].mT)  # ([E,] B, D)
             saved.append(xd)
         else:
             xd = h
@@ -157,11 +157,11 @@ def _forward(
             buf[..., -1] = 1
             # ([E,] n_out, n_in + D + 1)
             fused_weight = torch.cat([*weight_parts, params[slots.up], bias.unsqueeze(-1)], dim=-1)
-            y = torch.matmul(buf, fused_weight.mT)
+            y = mm(buf, fused_weight.mT)
             row_weight = fused_weight[..., :n_in]
         else:
             row_weight = _cat_columns(weight_parts)
-            y = torch.matmul(h, row_weight.mT)
+            y = mm(h, row_weight.mT)
             y += td
             y += bias.unsqueeze(-2)
         if fold:
@@ -273,24 +273,24 @@ def _backward(
         if buf is not None:
             if need(slots.weight, slots.up, slots.bias):
                 # ([E,] n_out, n_in + D + 1): W_SH, P_up and (from the ones column) b at once.
-                grad_fused = torch.matmul(grad_y.mT, buf)
+                grad_fused = mm(grad_y.mT, buf)
                 grad_weight = grad_fused[..., :n_in]
                 accumulate(slots.up, grad_fused[..., n_in:-1])
                 accumulate(slots.bias, grad_fused[..., -1])
             # Two GEMMs rather than one against the fused weight: grad_h stays contiguous, so
             # the P_down term below accumulates into it in place.
-            grad_td = torch.matmul(grad_y, params[slots.up])  # ([E,] B, D)
+            grad_td = mm(grad_y, params[slots.up])  # ([E,] B, D)
         else:
             if need(slots.bias):
                 accumulate(slots.bias, grad_y.sum(-2))
             if need(slots.weight):
-                grad_weight = torch.matmul(grad_y.mT, h)
+                grad_weight = mm(grad_y.mT, h)
             grad_td = grad_y
         if need(slots.weight):
             if fold:
-                grad_weight = _join_columns(grad_weight, torch.matmul(grad_c.mT, features), task_at)
+                grad_weight = _join_columns(grad_weight, mm(grad_c.mT, features), task_at)
             accumulate(slots.weight, grad_weight)
-        grad_h = torch.matmul(grad_y, weight) if need_grad_h else None
+        grad_h = mm(grad_y, weight) if need_grad_h else None
         grad_td = grad_td.reshape(-1, per_task, d_out)
         xd_grouped = xd.reshape(-1, per_task, d_in)
         flat_task_weight = task_weight.reshape(-1, d_in, d_out)
@@ -312,18 +312,18 @@ def _backward(
             )
             if need(features_index):
                 cols = slice(task_at, task_at + features.shape[-1])
-                grads[features_index] = torch.matmul(
-                    grad_c, params[slots.weight][..., cols]
-                ) + torch.matmul(grad_u, params[slots.down][..., cols])
+                grads[features_index] = mm(grad_c, params[slots.weight][..., cols]) + mm(
+                    grad_u, params[slots.down][..., cols]
+                )
         if not need_grad_h and not need(slots.down):
             break
         grad_xd = torch.bmm(grad_td, flat_task_weight.mT).view(*lead, batch, d_in)
         if slots.down >= 0:
             down = row_down_0 if fold else params[slots.down]
             if need(slots.down):
-                grad_down = torch.matmul(grad_xd.mT, h)
+                grad_down = mm(grad_xd.mT, h)
                 if fold:
-                    grad_down = _join_columns(grad_down, torch.matmul(grad_u.mT, features), task_at)
+                    grad_down = _join_columns(grad_down, mm(grad_u.mT, features), task_at)
                 accumulate(slots.down, grad_down)
             if need_grad_h:
                 # The P_down gradient is added inside the GEMM (beta = 1), not in a pass of its
