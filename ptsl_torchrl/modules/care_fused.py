@@ -281,13 +281,8 @@ def fused_grouped_care(
         and ``z`` ``(T, task_encoding_dim)``.
     """
     no_graph = layout.detach_state_encoding and layout.detach_task_encoding
-    transformed = torch._C._are_functorch_transforms_active()
-    if (no_graph or not torch.is_grad_enabled()) and not transformed:
-        # Nothing to differentiate (acting, target values, or a fully detached output): the
-        # kernels run directly, without the function's bookkeeping.
-        with torch.no_grad():
-            return _forward(obs, params, layout, split)[0]
-    # A fully detached output under vmap still goes through the function: its rule is what
+    # Nothing to differentiate (acting, target values, or a fully detached output): the kernels
+    # run without the function's bookkeeping (see FusedFunction.call); under vmap its rule still
     # batches the ensemble (the kernels write into fresh buffers, which a batched tensor cannot
     # be copied into).
     with torch.no_grad() if no_graph else contextlib.nullcontext():

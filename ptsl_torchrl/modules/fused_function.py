@@ -3,6 +3,12 @@
 Each fused stack is a forward that returns its output and the tensors its backward needs, and
 a hand-written backward. :class:`FusedFunction` turns such a pair into an autograd function
 that also runs under ``torch.vmap`` (SACLoss's twin critics) and ``torch.func.grad``.
+
+Under ``torch.vmap`` a call takes a direct route (``_dispatch``): the tensors are unwrapped
+at the vmap level and the function is applied once, one level down, to the stacked tensors.
+It is what torch's own handler for an ``autograd.Function`` does, without that handler's
+pytree walks over every argument and output, which cost as much as the forward of a small
+batch on each critic call. ``fused_applies`` says where the fused stacks cannot run at all.
 """
 
 from __future__ import annotations
@@ -116,7 +122,11 @@ class FusedFunction(torch.autograd.Function):
 
     @classmethod
     def call(cls, x: Tensor, params: list[Tensor], *static: Any) -> Tensor | tuple[Tensor, ...]:
-        """Apply the function to ``x`` with ``params``; ``static`` is passed on to both halves."""
+        """Apply the function to ``x`` with ``params``; ``static`` is passed on to both halves.
+
+        With grad disabled and no functorch transform active, nothing is recorded and ``run``
+        is called directly; under ``torch.vmap`` the rule runs on the unwrapped tensors.
+        """
         return _dispatch(FusedCall(cls, static), False, x, params)
 
     @staticmethod

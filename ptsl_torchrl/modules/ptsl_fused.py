@@ -382,9 +382,6 @@ def fused_grouped_ptsl(
     if task_features is not None:
         params = [*params, task_features]
         at = task_at
-    if not torch.is_grad_enabled() and not torch._C._are_functorch_transforms_active():
-        # No graph to record (acting, target values): the stack runs directly, without the
-        # autograd.Function's bookkeeping, which weighs most at acting batch sizes.
-        # Under vmap the function's rule is still needed to batch the ensemble in one call.
-        return _forward(x, params, layout, num_tasks, at)[0]
+    # With grad disabled (acting, target values) the stack runs without the function's
+    # bookkeeping, which weighs most at acting batch sizes (see FusedFunction.call).
     return _FusedGroupedPTSL.call(x, params, layout, num_tasks, at)
