@@ -11,7 +11,9 @@ per-sample weight gather (``gather``), with ``--autograd-ptsl`` on grouped ids w
 backbone's fused function (``autograd``), and CARE architectures with ``--autograd-care``
 without the encoder's fused function (``ag-care``), and CARE+PTSL with ``--unfolded`` with
 CARE's task encoding copied onto every row of the PTSL trunks' input instead of taken once per
-task (``unfolded``; ``fold_task_encoding=False``).
+task (``unfolded``; ``fold_task_encoding=False``), and with ``--torch-vmap-route`` the CARE and
+PTSL families with their fused functions taking torch's generic ``autograd.Function`` handler
+under the critics' vmap instead of the direct route (``torch-vmap``; ``DIRECT_VMAP=False``).
 
 Rounds interleave all configurations (every other round in reverse order) so that machine
 noise hits them alike and none always runs after the same neighbour; the best round of
@@ -26,6 +28,7 @@ benchmark.
     python benchmarks/module_throughput.py --autograd-ptsl   # + PTSL without its fused function
     python benchmarks/module_throughput.py --autograd-care   # + CARE without its fused function
     python benchmarks/module_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
+    python benchmarks/module_throughput.py --torch-vmap-route   # + torch's vmap handler instead
     python benchmarks/module_throughput.py --families care_ptsl   # the headline's two families only
     python benchmarks/module_throughput.py --split-batch 50   # + fixed and per-row cost of each
     python benchmarks/module_throughput.py --critics separate   # two critic calls, no vmap
@@ -68,6 +71,7 @@ from ptsl_torchrl.models import ActorNetwork, QNetwork, make_networks, make_qval
 from ptsl_torchrl.modules import (
     CAREEncoder,
     PTSLBackbone,
+    fused_function,
     grouped_task_ids,
     set_task_dispatch,
     task_grouped,
@@ -84,9 +88,11 @@ CARE_ARCHS = ("care", "care_ptsl")
 
 
 #: Variants of the grouped path: PTSL backbones with their plain autograd ops
-#: (``PTSLBackbone.fused``), CARE encoders with theirs (``CAREEncoder.fused``), and CARE's task
-#: encoding copied onto every row of a PTSL trunk's input (``fold_task_encoding``).
-GROUPED_VARIANTS = ("autograd", "ag-care", "unfolded")
+#: (``PTSLBackbone.fused``), CARE encoders with theirs (``CAREEncoder.fused``), CARE's task
+#: encoding copied onto every row of a PTSL trunk's input (``fold_task_encoding``), and the fused
+#: functions under vmap through torch's generic handler (``fused_function.DIRECT_VMAP``).
+GROUPED_VARIANTS = ("autograd", "ag-care", "unfolded", "torch-vmap")
+FUSED_ARCHS = ("care", "care_ptsl", "ptsl")
 
 #: How a step runs the twin critics: one vmapped call over their stacked parameters (SACLoss's
 #: way, the default) or two calls one after the other.
@@ -180,11 +186,22 @@ def make_step(
     def step() -> None:
         for p in params:
             p.grad = None
-        with task_grouped(dispatch == "grouped"):
+        with task_grouped(dispatch == "grouped"), vmap_route(variant != "torch-vmap"):
             out = actor(obs, task_id).sum() + twin_q(obs, action, task_id)
         out.backward()
 
     return step
+
+
+@contextlib.contextmanager
+def vmap_route(direct: bool) -> Iterator[None]:
+    """While open, the fused functions take the direct route under vmap (or torch's handler)."""
+    before = fused_function.DIRECT_VMAP
+    fused_function.DIRECT_VMAP = direct and before
+    try:
+        yield
+    finally:
+        fused_function.DIRECT_VMAP = before
 
 
 #: The ``--memory-load`` process: one thread streaming 64 MiB copies, far beyond any cache.
@@ -300,6 +317,12 @@ def main() -> None:
         "the trunks' input (fold_task_encoding=False)",
     )
     parser.add_argument(
+        "--torch-vmap-route",
+        action="store_true",
+        help="also time the grouped CARE and PTSL configs with their fused functions going "
+        "through torch's generic autograd.Function handler under the critics' vmap",
+    )
+    parser.add_argument(
         "--critics",
         choices=CRITICS,
         default="vmap",
@@ -361,6 +384,8 @@ def main() -> None:
                 dispatches.append("ag-care")
             if arch == "care_ptsl" and args.unfolded:
                 dispatches.append("unfolded")
+            if arch in FUSED_ARCHS and args.torch_vmap_route:
+                dispatches.append("torch-vmap")
             if arch in PTSL_ARCHS:
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
@@ -469,6 +494,12 @@ def main() -> None:
             for bench in args.benchmarks
         )
         print(f"care_ptsl/mtsac ratio (task encoding not folded): {before:.2f}")
+    if args.torch_vmap_route:
+        before = max(
+            over((bench, "care_ptsl", "torch-vmap"), (bench, BASELINE, "grouped"))
+            for bench in args.benchmarks
+        )
+        print(f"care_ptsl/mtsac ratio (torch's vmap handler): {before:.2f}")
     print(f"care_ptsl/mtsac ratio: {headline:.2f}")
 
 

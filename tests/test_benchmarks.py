@@ -48,13 +48,11 @@ PAIRED = ["--stat", "paired"]
 
 def test_module_benchmark(capsys, monkeypatch):
     argv = ["--batch-size", "20", "--rounds", "1", "--iters", "1", "--benchmarks", "MT10"]
-    _run(
-        "module_throughput",
-        [*argv, "--no-gather", "--autograd-ptsl", "--autograd-care", "--unfolded", *PAIRED],
-        monkeypatch,
-    )
+    argv += ["--no-gather", "--autograd-ptsl", "--autograd-care", "--unfolded"]
+    _run("module_throughput", [*argv, "--torch-vmap-route", *PAIRED], monkeypatch)
     out = capsys.readouterr().out
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out
+    assert "torch's vmap handler" in out and " torch-vmap " in out
     assert "task encoding not folded" in out and "under memory load" not in out
     assert "care_ptsl/mtsac per-round ratios (MT10): " in out and "(one round)" in out
     assert ", cpu; forward + backward of actor + twin critics (vmap)" in out
@@ -181,3 +179,16 @@ def test_split_ratios_leave_out_rounds_without_a_positive_base():
     module = _load("module_throughput")
     assert module._median_ratio([2.0, 3.0, 5.0], [1.0, 0.0, -1.0]) == 2.0
     assert math.isnan(module._median_ratio([1.0], [0.0]))
+
+
+def test_vmap_route_switches_and_restores():
+    from ptsl_torchrl.modules import fused_function
+
+    module = _load("module_throughput")
+    assert fused_function.DIRECT_VMAP
+    with module.vmap_route(False):
+        assert not fused_function.DIRECT_VMAP
+    assert fused_function.DIRECT_VMAP
+    with pytest.raises(RuntimeError), module.vmap_route(False):
+        raise RuntimeError
+    assert fused_function.DIRECT_VMAP
