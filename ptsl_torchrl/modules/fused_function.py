@@ -17,6 +17,7 @@ import inspect
 from typing import Any
 
 import torch
+import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
@@ -52,23 +53,27 @@ def mm(a: Tensor, b: Tensor) -> Tensor:
 
 
 def fused_applies() -> bool:
-    """Whether a fused function can run under the functorch transforms now active.
+    """Whether a fused function can run under the autograd modes and transforms now active.
 
-    Not under a gradient transform stacked on a vmap (``vmap(torch.func.grad(f))``, per-sample
-    gradients): that transform's backward gets the vmapped (logical) tensors, while the
-    intermediates were saved by the batched forward below it, with the ensemble axis. Callers
-    take their autograd ops there. Any other stack (none, vmaps, grad, ``grad(vmap(f))``) is
-    fine.
+    Not under forward-mode AD (``torch.func.jvp``, ``torch.autograd.forward_ad``): the functions
+    have no ``jvp``. Not under a gradient transform stacked on a vmap (``vmap(torch.func.grad(f))``,
+    per-sample gradients): that transform's backward gets the vmapped (logical) tensors, while
+    the intermediates were saved by the batched forward below it, with the ensemble axis. Nor
+    under any other functorch transform. Callers take their autograd ops there. Plain calls,
+    vmaps, ``torch.func.grad`` and ``grad(vmap(f))`` are fine.
     """
+    if forward_ad._current_level >= 0:  # a dual level is open
+        return False
     if not torch._C._are_functorch_transforms_active():
         return True
     if not _PRIMITIVES:  # the stack cannot be read: only the plain calls
         return False
     seen_vmap = False
     for interpreter in get_interpreter_stack():  # bottom to top
-        if interpreter.key() == TransformType.Vmap:
+        key = interpreter.key()
+        if key == TransformType.Vmap:
             seen_vmap = True
-        elif seen_vmap:
+        elif key != TransformType.Grad or seen_vmap:
             return False
     return True
 

@@ -397,6 +397,26 @@ def test_fused_under_vmap_and_torch_func_grad(mt10_embeddings, transforms):
         torch.testing.assert_close(grads[True][name], grads[False][name], msg=name)
 
 
+# torch's forward-mode AD loads its jvp decompositions with torch.jit.script (torch 2.13).
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
+def test_forward_mode_ad_takes_the_autograd_ops(mt10_embeddings):
+    # The fused function has no jvp: torch.func.jvp goes through the autograd path.
+    enc = _random_encoder(mt10_embeddings, 12)
+    obs = torch.randn(2 * T, OBS, dtype=torch.float64)
+    tangent = torch.randn_like(obs)
+    task_id = grouped_task_ids(2 * T, T)
+
+    def f(obs):
+        with task_grouped():
+            return enc(obs, task_id)
+
+    results = {}
+    for fused in (True, False):
+        enc.fused = fused
+        results[fused] = torch.func.jvp(f, (obs,), (tangent,))
+    torch.testing.assert_close(results[True], results[False])
+
+
 def test_fused_without_grad_runs_directly(mt10_embeddings, monkeypatch):
     from ptsl_torchrl.modules import care_fused
 

@@ -404,6 +404,34 @@ def test_fused_under_composed_transforms(transforms):
     torch.testing.assert_close(results[True], results[False])
 
 
+# torch's forward-mode AD loads its jvp decompositions with torch.jit.script (torch 2.13).
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
+@pytest.mark.parametrize("mode", ["func_jvp", "dual_tensors"])
+def test_forward_mode_ad_takes_the_autograd_ops(mode):
+    # The fused function has no jvp: forward-mode AD goes through the autograd path.
+    import torch.autograd.forward_ad as fwd
+
+    net = _net().double()
+    x = torch.randn(2 * T, DIMS["in_dim"], dtype=torch.float64)
+    tangent = torch.randn_like(x)
+    task_id = grouped_task_ids(2 * T, T)
+
+    def f(x):
+        with task_grouped():
+            return net(x, task_id)
+
+    results = {}
+    for fused in (True, False):
+        net.fused = fused
+        if mode == "func_jvp":
+            results[fused] = torch.func.jvp(f, (x,), (tangent,))
+        else:
+            with fwd.dual_level():
+                out = fwd.unpack_dual(f(fwd.make_dual(x, tangent)))
+                results[fused] = (out.primal, out.tangent)
+    torch.testing.assert_close(results[True], results[False])
+
+
 def test_fused_under_vmap_with_parameters_stacked_on_another_axis():
     # The vmap rule moves each tensor's vmapped axis to the front, wherever it is.
     nets = [_net(seed=s).double() for s in range(2)]
