@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from fused_checks import FORWARD_AD_WARNING, fused_and_autograd
 from torch.func import functional_call, stack_module_state
 
 from ptsl_torchrl.modules import grouped_task_ids, set_task_dispatch, task_grouped
@@ -397,8 +398,7 @@ def test_fused_under_vmap_and_torch_func_grad(mt10_embeddings, transforms):
         torch.testing.assert_close(grads[True][name], grads[False][name], msg=name)
 
 
-# torch's forward-mode AD loads its jvp decompositions with torch.jit.script (torch 2.13).
-@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
+@FORWARD_AD_WARNING
 def test_forward_mode_ad_takes_the_autograd_ops(mt10_embeddings):
     # The fused function has no jvp: torch.func.jvp goes through the autograd path.
     enc = _random_encoder(mt10_embeddings, 12)
@@ -410,11 +410,8 @@ def test_forward_mode_ad_takes_the_autograd_ops(mt10_embeddings):
         with task_grouped():
             return enc(obs, task_id)
 
-    results = {}
-    for fused in (True, False):
-        enc.fused = fused
-        results[fused] = torch.func.jvp(f, (obs,), (tangent,))
-    torch.testing.assert_close(results[True], results[False])
+    got, want = fused_and_autograd(enc, lambda: torch.func.jvp(f, (obs,), (tangent,)))
+    torch.testing.assert_close(got, want)
 
 
 def test_fused_without_grad_runs_directly(mt10_embeddings, monkeypatch):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from fused_checks import FORWARD_AD_WARNING, fused_and_autograd
 from torch import nn
 from torch.func import functional_call, stack_module_state
 
@@ -404,8 +405,7 @@ def test_fused_under_composed_transforms(transforms):
     torch.testing.assert_close(results[True], results[False])
 
 
-# torch's forward-mode AD loads its jvp decompositions with torch.jit.script (torch 2.13).
-@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
+@FORWARD_AD_WARNING
 @pytest.mark.parametrize("mode", ["func_jvp", "dual_tensors"])
 def test_forward_mode_ad_takes_the_autograd_ops(mode):
     # The fused function has no jvp: forward-mode AD goes through the autograd path.
@@ -420,16 +420,15 @@ def test_forward_mode_ad_takes_the_autograd_ops(mode):
         with task_grouped():
             return net(x, task_id)
 
-    results = {}
-    for fused in (True, False):
-        net.fused = fused
+    def run():
         if mode == "func_jvp":
-            results[fused] = torch.func.jvp(f, (x,), (tangent,))
-        else:
-            with fwd.dual_level():
-                out = fwd.unpack_dual(f(fwd.make_dual(x, tangent)))
-                results[fused] = (out.primal, out.tangent)
-    torch.testing.assert_close(results[True], results[False])
+            return torch.func.jvp(f, (x,), (tangent,))
+        with fwd.dual_level():
+            out = fwd.unpack_dual(f(fwd.make_dual(x, tangent)))
+            return out.primal, out.tangent
+
+    got, want = fused_and_autograd(net, run)
+    torch.testing.assert_close(got, want)
 
 
 def test_fused_under_vmap_with_parameters_stacked_on_another_axis():
