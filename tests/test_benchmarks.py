@@ -192,3 +192,48 @@ def test_vmap_route_switches_and_restores():
     with pytest.raises(RuntimeError), module.vmap_route(False):
         raise RuntimeError
     assert fused_function.DIRECT_VMAP
+
+
+def _perf_usable() -> bool:
+    import shutil
+    import subprocess
+
+    if shutil.which("perf") is None:
+        return False
+    probe = subprocess.run(
+        ["perf", "record", "-q", "-o", "/dev/null", "--", "true"], capture_output=True
+    )
+    return probe.returncode == 0
+
+
+def _run_perf_step(argv: list[str], monkeypatch) -> None:
+    monkeypatch.syspath_prepend(str(BENCHMARKS))  # it imports its sibling module_throughput
+    threads = torch.get_num_threads()
+    try:
+        _run("perf_step", argv, monkeypatch)
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.mark.skipif(not _perf_usable(), reason="needs Linux perf, allowed to record")
+def test_perf_step_profile(capsys, monkeypatch):
+    argv = ["--presets", "mtsac_mt10_v3", "--batch-size", "20", "--seconds", "1"]
+    _run_perf_step([*argv, "--threads", "1"], monkeypatch)
+    out = capsys.readouterr().out
+    assert "mtsac_mt10_v3: " in out and " ms/step over " in out
+    assert "main    libtorch_cpu" in out
+    assert "BLAS (all threads): packed sgemm " in out
+
+
+def test_perf_step_rejects_unknown_presets(capsys, monkeypatch):
+    with pytest.raises(SystemExit):
+        _run_perf_step(["--presets", "mtsac_mt10_v3", "care_ptls_mt10"], monkeypatch)
+    assert "unknown presets ['care_ptls_mt10']" in capsys.readouterr().err
+
+
+def test_perf_step_says_when_perf_is_missing(monkeypatch):
+    import shutil
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(SystemExit, match="perf not found"):
+        _run_perf_step(["--presets", "mtsac_mt10_v3", "--seconds", "1"], monkeypatch)
