@@ -117,7 +117,7 @@ def profile(preset: str, seconds: float, batch_size: int, workdir: Path) -> None
         shares[key] = shares.get(key, 0.0) + ns / 1e6 / steps
     print(f"  {'thread':7s} {'library':18s} {'ms/step':>8s} {'share':>6s}  what")
     for (role, lib), ms in sorted(shares.items(), key=lambda kv: (kv[0][0], -kv[1])):
-        if ms >= 0.05 * cpu_ms / 10:
+        if ms >= 0.1:  # ms per step
             share = 100 * ms / cpu_ms
             print(f"  {role:7s} {lib:18s} {ms:8.2f} {share:5.1f}%  {LIBRARIES.get(lib, '')}")
     packed = nocopy = 0.0
