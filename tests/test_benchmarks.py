@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -200,8 +201,10 @@ def _perf_usable() -> bool:
 
     if shutil.which("perf") is None:
         return False
+    # As the script does: a perf child attached to this (its parent) process.
     probe = subprocess.run(
-        ["perf", "record", "-q", "-o", "/dev/null", "--", "true"], capture_output=True
+        ["perf", "record", "-q", "-p", str(os.getpid()), "-o", "/dev/null", "--", "sleep", "0.1"],
+        capture_output=True,
     )
     return probe.returncode == 0
 
