@@ -350,7 +350,7 @@ class CAREEncoder(nn.Module):
         self, observation: Tensor, *, split: bool
     ) -> Tensor | tuple[Tensor, Tensor] | None:
         """The fused function on a grouped batch (see ``fused``); None where it cannot run."""
-        if not self.fused or torch.compiler.is_compiling() or not fused_applies():
+        if not self.fused or not fused_applies():
             return None
         fused = self._fused_layout()
         if fused is None:

@@ -59,9 +59,12 @@ def fused_applies() -> bool:
     have no ``jvp``. Not under a gradient transform stacked on a vmap (``vmap(torch.func.grad(f))``,
     per-sample gradients): that transform's backward gets the vmapped (logical) tensors, while
     the intermediates were saved by the batched forward below it, with the ensemble axis. Nor
-    under any other functorch transform. Callers take their autograd ops there. Plain calls,
-    vmaps, ``torch.func.grad`` and ``grad(vmap(f))`` are fine.
+    under any other functorch transform, nor while ``torch.compile`` traces (it fuses the
+    autograd ops' passes itself). Callers take their autograd ops there. Plain calls, vmaps,
+    ``torch.func.grad`` and ``grad(vmap(f))`` are fine.
     """
+    if torch.compiler.is_compiling():
+        return False
     if forward_ad._current_level >= 0:  # a dual level is open
         return False
     if not torch._C._are_functorch_transforms_active():

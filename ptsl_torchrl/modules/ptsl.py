@@ -591,7 +591,6 @@ class PTSLBackbone(nn.Module):
             and self.residual == "none"
             and batch > 0
             and batch % self.num_tasks == 0
-            and not torch.compiler.is_compiling()
             and fused_applies()
         )
 
