@@ -92,7 +92,8 @@ CARE_ARCHS = ("care", "care_ptsl")
 #: encoding copied onto every row of a PTSL trunk's input (``fold_task_encoding``), and the fused
 #: functions under vmap through torch's generic handler (``fused_function.DIRECT_VMAP``).
 GROUPED_VARIANTS = ("autograd", "ag-care", "unfolded", "torch-vmap")
-FUSED_ARCHS = ("care", "care_ptsl", "ptsl")
+#: Families with a fused function (CARE's, PTSL's or both).
+FUSED_ARCHS = tuple(dict.fromkeys(CARE_ARCHS + PTSL_ARCHS))
 
 #: How a step runs the twin critics: one vmapped call over their stacked parameters (SACLoss's
 #: way, the default) or two calls one after the other.

@@ -387,15 +387,14 @@ def test_fused_under_vmap_and_torch_func_grad(mt10_embeddings, transforms):
         with task_grouped():
             return functional_call(encs[0], (p, b), (obs, task_id)).square().sum()
 
-    grads = {}
-    for fused in (True, False):
-        encs[0].fused = fused
+    def run():
         if transforms == "grad_of_vmap":
-            grads[fused] = torch.func.grad(lambda p: torch.vmap(loss)(p, buffers).sum())(params)
-        else:
-            grads[fused] = torch.vmap(torch.func.grad(loss))(params, buffers)
+            return torch.func.grad(lambda p: torch.vmap(loss)(p, buffers).sum())(params)
+        return torch.vmap(torch.func.grad(loss))(params, buffers)
+
+    got, want = fused_and_autograd(encs[0], run)
     for name in params:
-        torch.testing.assert_close(grads[True][name], grads[False][name], msg=name)
+        torch.testing.assert_close(got[name], want[name], msg=name)
 
 
 @FORWARD_AD_WARNING

@@ -398,11 +398,8 @@ def test_fused_under_composed_transforms(transforms):
                 return torch.func.grad(lambda p: torch.vmap(one)(p, buffers).sum())(params)
             return torch.vmap(torch.func.grad(one))(params, buffers)
 
-    results = {}
-    for fused in (True, False):
-        base.fused = fused
-        results[fused] = run()
-    torch.testing.assert_close(results[True], results[False])
+    got, want = fused_and_autograd(base, run)
+    torch.testing.assert_close(got, want)
 
 
 @FORWARD_AD_WARNING
