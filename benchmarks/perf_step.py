@@ -3,7 +3,8 @@
 The module benchmark (``module_throughput.py``) times forward + backward of a preset's actor and
 twin critics; this script runs that same step in a loop and samples it with Linux ``perf``,
 attached once the step is warm (imports, network construction and the first calls are left
-out). For each preset it prints ms per step and the share of the samples:
+out). For each preset it prints the wall time per step and the sampled CPU time per step
+(perf's ``cpu-clock`` periods, all threads), split:
 
 * by thread (the main thread, and the intra-op worker threads of torch's thread pool) and by
   shared library: ``libtorch_cpu`` is the kernels and the dispatcher, ``libgomp`` the worker
@@ -13,8 +14,8 @@ out). For each preset it prints ms per step and the share of the samples:
   kernels, which it picks for products with a small dimension (the rank-``D`` projections and
   the per-task blocks) and which read their operands unpacked.
 
-Each share times the step's CPU time (threads x wall time per step) gives milliseconds. It
-needs ``perf`` installed and allowed to attach to the process (``perf_event_paranoid`` <= 2).
+Rows under 0.1 ms per step are left out. It needs ``perf`` installed and allowed to attach
+to the process (``perf_event_paranoid`` <= 2).
 
     python benchmarks/perf_step.py                              # same-budget MT-SAC, CARE+PTSL
     python benchmarks/perf_step.py --presets ptsl_mt10 --threads 1 --seconds 5
@@ -54,8 +55,8 @@ def _library(dso: str) -> str:
     return "other"
 
 
-def _report(data: Path, sort: str) -> list[tuple[float, list[str]]]:
-    """``perf report`` rows as (sampled CPU nanoseconds, the sort key's columns)."""
+def _report(data: Path, sort: str, steps: int) -> list[tuple[float, list[str]]]:
+    """``perf report`` rows as (sampled CPU ms per step, the sort key's columns)."""
     out = subprocess.run(
         [
             *("perf", "report", "-i", str(data), "--no-children", "--stdio", "-g", "none"),
@@ -69,7 +70,8 @@ def _report(data: Path, sort: str) -> list[tuple[float, list[str]]]:
     for line in out.splitlines():
         match = re.match(r"\s*(\d+)\s+(.*)", line)
         if match:
-            rows.append((float(match.group(1)), match.group(2).split()))
+            # cpu-clock periods are nanoseconds of CPU time
+            rows.append((float(match.group(1)) / 1e6 / steps, match.group(2).split()))
     return rows
 
 
@@ -102,31 +104,30 @@ def profile(preset: str, seconds: float, batch_size: int, workdir: Path) -> None
     elapsed = time.perf_counter() - start
     if perf.returncode != 0 or not data.exists():
         raise SystemExit(f"perf record failed (exit {perf.returncode}); is perf allowed here?")
-    by_library = _report(data, "pid,dso")
-    # Sampled CPU time (cpu-clock periods, ns) per step, over all threads.
-    cpu_ms = sum(ns for ns, _ in by_library) / 1e6 / steps
+    by_library = _report(data, "pid,dso", steps)
+    cpu_ms = sum(ms for ms, _ in by_library)  # over all threads
     print(
         f"\n{preset}: {elapsed / steps * 1e3:.1f} ms/step over {steps} steps, "
         f"{torch.get_num_threads()} threads, {cpu_ms:.1f} ms of sampled CPU time per step"
     )
     shares: dict[tuple[str, str], float] = {}
-    for ns, cols in by_library:
+    for ms, cols in by_library:
         tid = int(cols[0].split(":")[0])
         role = "main" if tid == os.getpid() else "worker"
         key = (role, _library(cols[-1]))
-        shares[key] = shares.get(key, 0.0) + ns / 1e6 / steps
+        shares[key] = shares.get(key, 0.0) + ms
     print(f"  {'thread':7s} {'library':18s} {'ms/step':>8s} {'share':>6s}  what")
     for (role, lib), ms in sorted(shares.items(), key=lambda kv: (kv[0][0], -kv[1])):
         if ms >= 0.1:  # ms per step
             share = 100 * ms / cpu_ms
             print(f"  {role:7s} {lib:18s} {ms:8.2f} {share:5.1f}%  {LIBRARIES.get(lib, '')}")
     packed = nocopy = 0.0
-    for ns, cols in _report(data, "sym"):
+    for ms, cols in _report(data, "sym", steps):
         name = cols[-1]
         if "sgemm_kernel_nocopy" in name:
-            nocopy += ns / 1e6 / steps
+            nocopy += ms
         elif "sgemm" in name:
-            packed += ns / 1e6 / steps  # packed kernels and their packing copies
+            packed += ms  # packed kernels and their packing copies
     print(f"  BLAS (all threads): packed sgemm {packed:.2f} ms/step, nocopy sgemm {nocopy:.2f}")
 
 
