@@ -31,11 +31,16 @@ try:  # functorch's interpreter-stack primitives, which its own autograd.Functio
         peek_interpreter_stack,
         pop_dynamic_layer_stack,
         push_dynamic_layer_stack,
+        unwrap_if_dead,
     )
 
     _PRIMITIVES = True
 except ImportError:  # pragma: no cover - a torch without them
     _PRIMITIVES = False
+
+    def unwrap_if_dead(tensor: Tensor) -> Tensor:
+        return tensor
+
 
 #: Whether ``_dispatch`` takes the direct route under vmap (else torch's own handler).
 DIRECT_VMAP = _PRIMITIVES
@@ -238,7 +243,7 @@ def _dispatch(
         if not torch.is_grad_enabled():
             # No graph to record (acting, SACLoss's target values): the stack runs directly.
             return function.run(x, list(params), *call.static)[0]
-        return function.apply(call, ensemble, x, *params)
+        return _apply_plain(function, call, ensemble, x, params)
     if not DIRECT_VMAP:
         return function.apply(call, ensemble, x, *params)
     interpreter = peek_interpreter_stack()
@@ -261,6 +266,26 @@ def _dispatch(
     if isinstance(out, tuple):
         return tuple(_add_batch_dim(o, d, level) for o, d in zip(out, out_dims, strict=True))
     return _add_batch_dim(out, out_dims, level)
+
+
+def _apply_plain(
+    function: type[FusedFunction],
+    call: FusedCall,
+    ensemble: bool,
+    x: Tensor,
+    params: list[Tensor],
+) -> Tensor | tuple[Tensor, ...]:
+    """``function.apply`` with no functorch transform active, without its Python prologue.
+
+    With no transform active, ``autograd.Function.apply`` binds the arguments to ``forward``'s
+    signature (to fill in defaults for ``setup_context``; ``forward`` has none) and unwraps
+    functorch wrappers left over from an exited transform, one Python step per argument (about
+    half of a call's cost for a network's forty-odd tensors), then calls the C++ ``apply``.
+    Here the same C++ ``apply`` is called directly, after the same unwrapping.
+    """
+    x = unwrap_if_dead(x)
+    params = [unwrap_if_dead(p) for p in params]
+    return super(torch.autograd.Function, function).apply(call, ensemble, x, *params)
 
 
 # ``autograd.Function.apply`` binds its arguments to ``forward``'s signature on every call (to
