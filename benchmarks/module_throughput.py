@@ -62,7 +62,7 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 
 import torch
 from tensordict import TensorDict
@@ -134,8 +134,13 @@ def twin_critics(
     return vmapped, [p for p in stacked.values(True, True) if p.requires_grad]
 
 
-def preset_networks(name: str) -> tuple[torch.nn.Module, torch.nn.Module, torch.nn.Module]:
-    """A preset's plain actor network and two independently initialised Q networks."""
+def preset_networks(
+    name: str, overrides: Mapping[str, object] | None = None
+) -> tuple[torch.nn.Module, torch.nn.Module, torch.nn.Module]:
+    """A preset's plain actor network and two independently initialised Q networks.
+
+    ``overrides``: builder keyword arguments that replace the preset's (e.g. smaller widths).
+    """
     preset = PRESETS[name]
     actor, q1 = make_networks(
         arch=preset.arch,
@@ -143,7 +148,7 @@ def preset_networks(name: str) -> tuple[torch.nn.Module, torch.nn.Module, torch.
         observation_dim=preset.observation_dim,
         action_dim=ACTION_DIM,
         task_names=metaworld_task_names(preset.benchmark),
-        **preset.arch_kwargs,
+        **{**preset.arch_kwargs, **(overrides or {})},
     )
     return actor, *make_qvalue_nets(q1)
 
@@ -154,17 +159,19 @@ def make_step(
     dispatch: str,
     critics: str = "vmap",
     device: torch.device | str = "cpu",
+    overrides: Mapping[str, object] | None = None,
 ) -> Callable[[], None]:
     """A closure running one forward + backward of the preset's actor and twin critics.
 
     ``dispatch``: ``"grouped"``, ``"bucketed"``, ``"gather"``, or one of ``GROUPED_VARIANTS``.
-    ``critics``: how the twin critics run (``twin_critics``).
+    ``critics``: how the twin critics run (``twin_critics``). ``overrides``: see
+    ``preset_networks``.
     """
     variant = dispatch if dispatch in GROUPED_VARIANTS else None
     if variant is not None:
         dispatch = "grouped"
     preset = PRESETS[name]
-    nets = actor, q1, q2 = tuple(net.to(device) for net in preset_networks(name))
+    nets = actor, q1, q2 = tuple(net.to(device) for net in preset_networks(name, overrides))
     for net in nets:
         set_task_dispatch(net, "auto" if dispatch == "grouped" else dispatch)
         for module in net.modules():

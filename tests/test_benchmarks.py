@@ -240,3 +240,43 @@ def test_perf_step_says_when_perf_is_missing(monkeypatch):
     monkeypatch.setattr(shutil, "which", lambda name: None)
     with pytest.raises(SystemExit, match="perf not found"):
         _run_perf_step(["--presets", "mtsac_mt10_v3", "--seconds", "1"], monkeypatch)
+
+
+@pytest.fixture
+def overhead_floor(monkeypatch):
+    """The overhead_floor script as a module (it imports its sibling module_throughput)."""
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    threads = torch.get_num_threads()
+    yield _load("overhead_floor")
+    torch.set_num_threads(threads)  # main() sets it
+
+
+def test_overhead_floor(overhead_floor, capsys):
+    overhead_floor.main(
+        ["--rounds", "1", "--iters", "1", "--families", "care_ptsl", "--width", "4"]
+    )
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[0].startswith("widths 4 (ptsl_dim 2), one row per task, 1 threads, cpu clock")
+    rows = {line.split()[1]: line.split() for line in out[2:]}
+    assert set(rows) == {"mtsac_matched", "care_ptsl"}
+    assert rows["mtsac_matched"][4] == "1.00"  # the baseline's own ratio
+    # CARE+PTSL makes more calls than MT-SAC: aten operations and Python function calls.
+    assert int(rows["care_ptsl"][5]) > int(rows["mtsac_matched"][5]) > 0
+    assert int(rows["care_ptsl"][6]) > int(rows["mtsac_matched"][6]) > 0
+
+
+def test_overhead_floor_cuts_every_width(overhead_floor):
+    assert overhead_floor.tiny_widths("care_ptsl_mt10", 8) == {
+        "hidden_dim": 8,
+        "encoder_hidden_dim": 8,
+        "feature_dim": 8,
+        "task_encoding_dim": 8,
+        "ptsl_dim": 4,
+    }
+    assert overhead_floor.tiny_widths("mtsac_matched_mt10", 3) == {"hidden_dim": 3}
+
+
+def test_overhead_floor_rejects_a_zero_width(overhead_floor, capsys):
+    with pytest.raises(SystemExit):
+        overhead_floor.main(["--width", "0"])
+    assert "must be positive" in capsys.readouterr().err
