@@ -21,3 +21,21 @@ def fused_and_autograd(module: nn.Module, run: Callable[[], Any]) -> tuple[Any, 
         module.fused = fused
         results[fused] = run()
     return results[True], results[False]
+
+
+def record_applications(monkeypatch: pytest.MonkeyPatch, function: type) -> list[bool]:
+    """The ensemble flag of every application of ``function`` (a fused function), in order.
+
+    Both routes that apply it are watched: ``function.apply`` (torch's, under a transform)
+    and ``fused_function._apply_plain`` (no transform left).
+    """
+    from ptsl_torchrl.modules import fused_function
+
+    applied: list[bool] = []
+    apply = function.apply
+    monkeypatch.setattr(function, "apply", lambda *a: applied.append(a[1]) or apply(*a))
+    apply_plain = fused_function._apply_plain
+    monkeypatch.setattr(
+        fused_function, "_apply_plain", lambda *a: applied.append(a[2]) or apply_plain(*a)
+    )
+    return applied

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from fused_checks import FORWARD_AD_WARNING, fused_and_autograd
+from fused_checks import FORWARD_AD_WARNING, fused_and_autograd, record_applications
 from torch.func import functional_call, stack_module_state
 
 from ptsl_torchrl.modules import grouped_task_ids, set_task_dispatch, task_grouped
@@ -414,17 +414,9 @@ def test_forward_mode_ad_takes_the_autograd_ops(mt10_embeddings):
 
 
 def test_fused_without_grad_runs_directly(mt10_embeddings, monkeypatch):
-    from ptsl_torchrl.modules import care_fused, fused_function
+    from ptsl_torchrl.modules import care_fused
 
-    applied = []
-    apply = care_fused._FusedGroupedCARE.apply
-    monkeypatch.setattr(
-        care_fused._FusedGroupedCARE, "apply", lambda *a: applied.append(1) or apply(*a)
-    )
-    apply_plain = fused_function._apply_plain  # the route with no transform left
-    monkeypatch.setattr(
-        fused_function, "_apply_plain", lambda *a: applied.append(1) or apply_plain(*a)
-    )
+    applied = record_applications(monkeypatch, care_fused._FusedGroupedCARE)
     enc = _random_encoder(mt10_embeddings, 9)
     obs, task_id = torch.randn(2 * T, OBS, dtype=torch.float64), grouped_task_ids(2 * T, T)
     outputs = {}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from fused_checks import FORWARD_AD_WARNING, fused_and_autograd
+from fused_checks import FORWARD_AD_WARNING, fused_and_autograd, record_applications
 from torch import nn
 from torch.func import functional_call, stack_module_state
 
@@ -353,17 +353,9 @@ def test_fused_under_vmap_matches_autograd(batched_input, out_dim, route, monkey
 def test_fused_under_vmap_applies_the_function_once_on_the_stacked_tensors(monkeypatch):
     # The direct route: no call of the function on the vmapped tensors (torch's handler makes
     # one, which re-enters through the rule), one on the unwrapped, stacked ones.
-    from ptsl_torchrl.modules import fused_function, ptsl_fused
+    from ptsl_torchrl.modules import ptsl_fused
 
-    applied = []  # the ensemble flag of each application of the function
-    apply = ptsl_fused._FusedGroupedPTSL.apply
-    monkeypatch.setattr(
-        ptsl_fused._FusedGroupedPTSL, "apply", lambda *a: applied.append(a[1]) or apply(*a)
-    )
-    apply_plain = fused_function._apply_plain  # the route with no transform left
-    monkeypatch.setattr(
-        fused_function, "_apply_plain", lambda *a: applied.append(a[2]) or apply_plain(*a)
-    )
+    applied = record_applications(monkeypatch, ptsl_fused._FusedGroupedPTSL)
     nets = [_net(seed=s) for s in range(2)]
     params, buffers = stack_module_state(nets)
     x = torch.randn(2 * T, DIMS["in_dim"])
@@ -468,17 +460,9 @@ def test_fused_under_vmap_with_parameters_stacked_on_another_axis():
 def test_fused_without_grad_runs_the_stack_directly(ensemble, monkeypatch):
     # Acting and SACLoss's target values run with grad disabled: no autograd.Function there,
     # under vmap either (its rule runs the batched stack directly, with nothing to record).
-    from ptsl_torchrl.modules import fused_function, ptsl_fused
+    from ptsl_torchrl.modules import ptsl_fused
 
-    applied = []  # the ensemble flag of each application of the function
-    apply = ptsl_fused._FusedGroupedPTSL.apply
-    monkeypatch.setattr(
-        ptsl_fused._FusedGroupedPTSL, "apply", lambda *a: applied.append(a[1]) or apply(*a)
-    )
-    apply_plain = fused_function._apply_plain  # the route with no transform left
-    monkeypatch.setattr(
-        fused_function, "_apply_plain", lambda *a: applied.append(a[2]) or apply_plain(*a)
-    )
+    applied = record_applications(monkeypatch, ptsl_fused._FusedGroupedPTSL)
     nets = [_net(seed=s) for s in range(2)]
     x = torch.randn(2 * T, DIMS["in_dim"])
     task_id = grouped_task_ids(2 * T, T)
