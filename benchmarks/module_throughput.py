@@ -356,8 +356,8 @@ def main() -> None:
         default=None,
         metavar="N",
         help="also time the grouped configs at batch N (in the same rounds) and split each "
-        "step into a fixed cost per step and a cost per row; N a multiple of the task count "
-        "(10, 50) keeps the grouped path",
+        "step into a fixed cost per step and a cost per row; N of at least the task count "
+        "(10, 50) keeps the fused grouped path",
     )
     parser.add_argument(
         "--stat",

@@ -81,8 +81,8 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=5, help="steps per round and variant")
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall")
     args = parser.parse_args()
-    if args.batch_size % NUM_TASKS:
-        parser.error(f"--batch-size must be a multiple of {NUM_TASKS} (grouped batches)")
+    if args.batch_size < NUM_TASKS:
+        parser.error(f"--batch-size must be at least {NUM_TASKS} (a row per task)")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     clock = time.perf_counter if args.clock == "wall" else time.process_time

@@ -165,9 +165,10 @@ def test_fused_backbone_benchmark(capsys, monkeypatch):
     assert out.strip().splitlines()[-1].startswith("fused/autograd ratio: ")
 
 
-def test_fused_backbone_benchmark_rejects_uneven_batches(monkeypatch):
+def test_fused_backbone_benchmark_rejects_batches_without_a_row_per_task(monkeypatch, capsys):
     with pytest.raises(SystemExit):
-        _run("ptsl_fused_throughput", ["--batch-size", "25"], monkeypatch)
+        _run("ptsl_fused_throughput", ["--batch-size", "5"], monkeypatch)
+    assert "at least 10 (a row per task)" in capsys.readouterr().err
 
 
 def test_gemm_alignment_benchmark(capsys, monkeypatch):

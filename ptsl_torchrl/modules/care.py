@@ -127,11 +127,12 @@ class CAREEncoder(nn.Module):
         detach_task_encoding: see above.
         detach_state_encoding: see above.
         task_dispatch: how each row gets its task's table row (attention weights, mixed
-            bias, ``z``). ``"grouped"``: the batch has the task-major, equal-count layout of
+            bias, ``z``). ``"grouped"``: the batch has the task-major layout of
             :func:`~ptsl_torchrl.modules.grouped_task_ids`, each task's block of rows runs
             on its own (attention-scaled) first expert layer and the ``T`` table rows broadcast
-            over the blocks (ids not read; a batch whose size ``T`` does not divide falls
-            back to the gather); ``"bucketed"`` / ``"gather"``: a row gather by id.
+            over the blocks (ids not read; where ``T`` does not divide the batch, only the
+            fused function does this, the autograd ops gather by id); ``"bucketed"`` /
+            ``"gather"``: a row gather by id.
             ``"auto"`` (default): grouped inside a :func:`~ptsl_torchrl.modules.task_grouped`
             block, gather outside. An attribute, so
             :func:`~ptsl_torchrl.modules.set_task_dispatch` changes it too.
@@ -224,13 +225,17 @@ class CAREEncoder(nn.Module):
         w_all, z_all = self._task_tables()
         return self._rows(w_all, task_id), self._rows(z_all, task_id)  # (*B, K), (*B, d)
 
-    def _grouped_size(self, task_id: Tensor) -> tuple[int, int] | None:
-        """``(T, B / T)`` if rows take the grouped layout (see ``task_dispatch``), else None."""
+    def _is_grouped(self, task_id: Tensor) -> bool:
+        """Whether rows take the grouped layout (see ``task_dispatch``), a row per task or more."""
         dispatch = self.task_dispatch
         if dispatch == "auto":
             dispatch = "grouped" if task_grouping_enabled() else "gather"
+        return dispatch == "grouped" and task_id.numel() >= self.num_tasks
+
+    def _grouped_size(self, task_id: Tensor) -> tuple[int, int] | None:
+        """``(T, B / T)`` if rows take the grouped layout with equal counts, else None."""
         per_task, extra = divmod(task_id.numel(), self.num_tasks)
-        if dispatch == "grouped" and extra == 0 and per_task > 0:
+        if extra == 0 and self._is_grouped(task_id):
             return self.num_tasks, per_task
         return None
 
@@ -346,6 +351,22 @@ class CAREEncoder(nn.Module):
         hw = torch.relu(torch.baddbmm(b_in, obs, w_in))  # (T, P, K h) = [w_k h_k]_k
         return hw @ out.weight.flatten(0, 1) + e_bias_all[:, None]  # (T, P, f)
 
+    def _gathered(
+        self, observation: Tensor, task_id: Tensor, w_all: Tensor, z_all: Tensor | None = None
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """``e`` ``(*B, f)`` of any batch (autograd ops), with each row's ``z`` if ``z_all``."""
+        # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k
+        # (see _grouped_state_encoding); one gather picks each row's weights, mixed bias and z.
+        out = self.expert_out
+        e_bias_all = w_all @ out.bias  # (T, f)
+        parts = [w_all, e_bias_all] if z_all is None else [w_all, e_bias_all, z_all]
+        sizes = [part.shape[-1] for part in parts]
+        w, e_bias, *z = self._rows(torch.cat(parts, dim=-1), task_id).split(sizes, dim=-1)
+        h = torch.relu(self.expert_in.forward_shared(observation))  # (*B, K, h)
+        hw = (h * w.unsqueeze(-1)).flatten(-2)  # (*B, K h)
+        e = hw @ out.weight.flatten(0, 1) + e_bias  # (*B, f)
+        return e if z_all is None else (e, z[0])
+
     def _run_fused(
         self, observation: Tensor, *, split: bool
     ) -> Tensor | tuple[Tensor, Tensor] | None:
@@ -377,15 +398,18 @@ class CAREEncoder(nn.Module):
             options applied, such that ``forward`` is ``cat([e, z[task_id]], -1)``; or ``None``
             where the batch does not take the grouped path (see ``task_dispatch``).
         """
-        grouped = self._grouped_size(task_id)
-        if grouped is None:
+        if not self._is_grouped(task_id):
             return None
         split = self._run_fused(observation, split=True)
         if split is not None:
             e, z = split
         else:
             w_all, z = self._task_tables()
-            e = self._grouped_state_encoding(observation, w_all, grouped[1])
+            grouped = self._grouped_size(task_id)
+            if grouped is None:  # unequal counts: the autograd ops gather by id
+                e = self._gathered(observation, task_id, w_all)
+            else:
+                e = self._grouped_state_encoding(observation, w_all, grouped[1])
         if self.detach_state_encoding:
             e = e.detach()
         if self.detach_task_encoding:
@@ -402,28 +426,19 @@ class CAREEncoder(nn.Module):
         Returns:
             ``(*B, feature_dim + task_encoding_dim)``: ``[e ; z]``.
         """
-        k, f, d = self.num_experts, self.feature_dim, self.task_encoding_dim
-        grouped = self._grouped_size(task_id)
-        if grouped is not None:
+        f, d = self.feature_dim, self.task_encoding_dim
+        if self._is_grouped(task_id):
             out = self._run_fused(observation, split=False)
             if out is not None:
                 return out.view(*task_id.shape, f + d)
         w_all, z_all = self._task_tables()
+        grouped = self._grouped_size(task_id)
         if grouped is not None:
             num_tasks, per_task = grouped
             e = self._grouped_state_encoding(observation, w_all, per_task)  # (T, P, f)
             z = z_all[:, None].expand(num_tasks, per_task, d)
         else:
-            # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k
-            # (see _grouped_state_encoding); one gather picks each row's weights, mixed bias
-            # and z.
-            out = self.expert_out
-            e_bias_all = w_all @ out.bias  # (T, f)
-            table = torch.cat([w_all, e_bias_all, z_all], dim=-1)  # (T, K + f + d)
-            w, e_bias, z = self._rows(table, task_id).split([k, f, d], dim=-1)
-            h = torch.relu(self.expert_in.forward_shared(observation))  # (*B, K, h)
-            hw = (h * w.unsqueeze(-1)).flatten(-2)  # (*B, K h)
-            e = hw @ out.weight.flatten(0, 1) + e_bias  # (*B, f)
+            e, z = self._gathered(observation, task_id, w_all, z_all)
         if self.detach_state_encoding:
             e = e.detach()
         if self.detach_task_encoding:

@@ -1,7 +1,7 @@
 """CARE's encoder on a task-grouped batch as one autograd function with a hand-written backward.
 
 :class:`~ptsl_torchrl.modules.care.CAREEncoder` computes, for the ``P`` rows of each task ``t``
-(task-major, equal counts),
+(task-major, counts as equal as possible: see :mod:`~ptsl_torchrl.modules.task_blocks`),
 
     z_t = MLP_z(ReLU(l_t)),   w_t = softmax(MLP_w(z_t)),
     e = Σ_k w_tk ReLU(s W^in_k + b^in_k) W^out_k + Σ_k w_tk b^out_k
@@ -31,6 +31,14 @@ import torch
 from torch import Tensor
 
 from ptsl_torchrl.modules.fused_function import FusedFunction, mm
+from ptsl_torchrl.modules.task_blocks import (
+    add_per_task,
+    copy_per_task_,
+    per_task_matmul,
+    per_task_outer,
+    per_task_sum,
+    task_blocks,
+)
 
 __all__ = ["CARELayout", "fused_grouped_care"]
 
@@ -124,10 +132,8 @@ def _forward(
     w_in, b_in = (params[i] for i in layout.expert_in)
     w_out, b_out = (params[i] for i in layout.expert_out)
     *lead, batch, obs_dim = obs.shape
-    num_tasks = layout.num_tasks
-    per_task = batch // num_tasks
-    k, h, f = w_out.shape[-3:]
-    d = z.shape[-1]
+    blocks = task_blocks(batch, layout.num_tasks)
+    f, d = w_out.shape[-1], z.shape[-1]
     # Each task's first expert layer, scaled by its attention weights, with the bias as an
     # extra input row (against a column of ones in the state: the GEMM adds it, with no
     # broadcast pass over the (B, K h) output, and the backward's GEMM gives its gradient).
@@ -136,21 +142,19 @@ def _forward(
     obs_aug = obs.new_empty(*lead, batch, obs_dim + 1)
     obs_aug[..., :obs_dim] = obs
     obs_aug[..., obs_dim] = 1
-    hw = torch.bmm(
-        obs_aug.view(-1, per_task, obs_dim + 1), w_in_t.view(-1, obs_dim + 1, k * h)
-    ).relu_()  # (lead T, P, K h) = [w_k ReLU(s W_k + b_k)]_k
-    hw = hw.view(*lead, batch, k * h)
+    hw = per_task_matmul(obs_aug, w_in_t, blocks).relu_()  # (*lead, B, K h) = [w_k ReLU(.)]_k
     e = mm(hw, w_out.flatten(-3, -2))  # (*lead, B, f)
     e_bias = mm(w, b_out)  # (*lead, T, f): the mixed output bias, per task
     saved["hw"], saved["obs_aug"], saved["w_aug"] = hw, obs_aug, w_aug
     if split:
-        e.view(*lead, num_tasks, per_task, f).add_(e_bias.unsqueeze(-2))
+        add_per_task(e, e_bias, blocks)
         return (e, z), saved
-    out = obs.new_empty(*lead, num_tasks, per_task, f + d)
-    # The bias add and z's broadcast over each task's block write the output directly.
-    torch.add(e.view(*lead, num_tasks, per_task, f), e_bias.unsqueeze(-2), out=out[..., :f])
-    out[..., f:] = z.unsqueeze(-2)
-    return out.view(*lead, batch, f + d), saved
+    out = obs.new_empty(*lead, batch, f + d)
+    # The output is written in place of a concatenation: e, its per-task bias, and z's
+    # broadcast over each task's rows.
+    add_per_task(e, e_bias, blocks, out=out[..., :f])
+    copy_per_task_(out[..., f:], z, blocks)
+    return out, saved
 
 
 def _backward(
@@ -171,11 +175,9 @@ def _backward(
     grads: list[Tensor | None] = [None] * len(params)
     w_out, b_out = (params[i] for i in layout.expert_out)
     z, w, hw = saved["z"], saved["w"], saved["hw"]
-    *lead, batch, obs_dim = obs.shape
-    num_tasks = layout.num_tasks
-    per_task = batch // num_tasks
+    batch, obs_dim = obs.shape[-2:]
+    blocks = task_blocks(batch, layout.num_tasks)
     k, h, f = w_out.shape[-3:]
-    d = z.shape[-1]
 
     def need(*indices: int) -> bool:
         return any(needs_param_grad[i] for i in indices)
@@ -183,20 +185,17 @@ def _backward(
     z_trains = not layout.detach_task_encoding and need(*layout.task_params)
     if split:
         grad_e_rows, grad_z = grad_out
-        grad_e = None if grad_e_rows is None else grad_e_rows.view(*lead, num_tasks, per_task, f)
         if not z_trains:
             grad_z = None
     else:
-        # reshape, not view: the gradient may be a column slice (the critic's [x ; a] input).
-        grad_o = grad_out.reshape(*lead, num_tasks, per_task, f + d)
-        grad_z = grad_o[..., f:].sum(-2) if z_trains else None  # (*lead, T, d)
-        grad_e = grad_o[..., :f]  # (*lead, T, P, f), a strided view
-        grad_e_rows = grad_e.reshape(*lead, batch, f)
+        # The gradient may be a column slice (the critic's [x ; a] input): strided views.
+        grad_z = per_task_sum(grad_out[..., f:], blocks) if z_trains else None  # (*lead, T, d)
+        grad_e_rows = grad_out[..., :f]  # (*lead, B, f)
     grad_obs = None
-    if not layout.detach_state_encoding and grad_e is not None:
+    if not layout.detach_state_encoding and grad_e_rows is not None:
         if need(*layout.expert_out):
             grads[layout.expert_out[0]] = mm(hw.mT, grad_e_rows).view(w_out.shape)
-        grad_e_bias = grad_e.sum(-2)  # (*lead, T, f)
+        grad_e_bias = per_task_sum(grad_e_rows, blocks)  # (*lead, T, f)
         grad_w = mm(grad_e_bias, b_out.mT)  # (*lead, T, K)
         if need(layout.expert_out[1]):
             grads[layout.expert_out[1]] = mm(w.mT, grad_e_bias)
@@ -207,16 +206,14 @@ def _backward(
             grad_pre = mm(grad_e_rows, w_out.flatten(-3, -2).mT)  # (*lead, B, K h)
             grad_pre = torch.ops.aten.threshold_backward.grad_input(
                 grad_pre, hw, 0, grad_input=grad_pre
-            ).view(-1, per_task, k * h)
+            )
             obs_aug, w_aug = saved["obs_aug"], saved["w_aug"]
             # Gradient of the scaled first layer and its bias row: (*lead, T, obs + 1, K, h).
-            grad_w_in_t = torch.bmm(obs_aug.view(-1, per_task, obs_dim + 1).mT, grad_pre).view(
-                *lead, num_tasks, obs_dim + 1, k, h
-            )
+            grad_w_in_t = per_task_outer(obs_aug, grad_pre, blocks).unflatten(-1, (k, h))
             if needs_obs_grad:
                 w_in_t = w_aug[..., :obs_dim, :, :].unsqueeze(-4) * w[..., :, None, :, None]
-                w_in_t = w_in_t.flatten(-2).reshape(-1, obs_dim, k * h)
-                grad_obs = torch.bmm(grad_pre, w_in_t.mT).view(obs.shape)
+                w_in_t = w_in_t.flatten(-2)  # (*lead, T, obs, K h)
+                grad_obs = per_task_matmul(grad_pre, w_in_t.mT, blocks).view(obs.shape)
             if need(*layout.expert_in):
                 grad_w_aug = (grad_w_in_t * w[..., :, None, :, None]).sum(-4)  # (*lead, o+1, K, h)
                 grads[layout.expert_in[0]] = grad_w_aug[..., :obs_dim, :, :].movedim(-2, -3)
@@ -267,10 +264,10 @@ class _FusedGroupedCARE(FusedFunction):
 def fused_grouped_care(
     obs: Tensor, params: list[Tensor], layout: CARELayout, split: bool = False
 ) -> Tensor | tuple[Tensor, Tensor]:
-    """CARE's ``[e ; z]`` on a task-grouped batch with equal per-task counts.
+    """CARE's ``[e ; z]`` on a task-grouped batch (the ``grouped_task_ids`` layout).
 
     Args:
-        obs: ``(B, obs_dim)``, rows task-major; ``B`` a multiple of ``layout.num_tasks``.
+        obs: ``(B, obs_dim)``, rows task-major, ``B >= layout.num_tasks``.
         params: the encoder's tensors, the frozen embeddings included, as ``layout`` indexes.
         layout: see :class:`CARELayout`.
         split: return ``e`` and the task encodings of the ``T`` tasks apart instead of ``z``

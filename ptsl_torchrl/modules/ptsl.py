@@ -419,7 +419,7 @@ class PTSLBackbone(nn.Module):
         residual_previous_projection: include ``xd_{i-1}`` in the residual (authors' code).
         task_dispatch: ``"auto"``, ``"grouped"``, ``"bucketed"`` or ``"gather"`` (module
             docstring); an attribute, so it can be changed after construction.
-        fused: on grouped batches with equal per-task counts and ``residual="none"``, run the
+        fused: on grouped batches with a row per task or more and ``residual="none"``, run the
             stack as one autograd function with a hand-written backward
             (:mod:`ptsl_torchrl.modules.ptsl_fused`: same values and gradients, fewer memory
             passes) in eager mode; ``False`` keeps the plain autograd ops. An attribute too.
@@ -589,8 +589,7 @@ class PTSLBackbone(nn.Module):
             self.fused
             and dispatch == "grouped"
             and self.residual == "none"
-            and batch > 0
-            and batch % self.num_tasks == 0
+            and batch >= self.num_tasks  # every task has a row (the blocks need one)
             and fused_applies()
         )
 

@@ -20,9 +20,11 @@ every bias is one more pass, as vmap splits a linear into a batched matmul and a
   actor loss runs the critics with frozen parameters), and builds no autograd graph.
 
 It computes what the autograd path computes (tested to float tolerance, values and gradients),
-for the ``"grouped"`` layout with equal per-task counts and no residual; the backbone uses it
-there in eager mode and keeps the autograd path everywhere else (residual modes, uneven counts,
-the other dispatches, and ``torch.compile``, which fuses those passes itself).
+for the ``"grouped"`` layout with a row per task or more (each per-task product one batched
+matmul per block of equal counts, :mod:`~ptsl_torchrl.modules.task_blocks`) and no residual;
+the backbone uses it there in eager mode and keeps the autograd path everywhere else (residual
+modes, batches with a task left out, the other dispatches, and ``torch.compile``, which fuses
+those passes itself).
 
 Shapes: a plain call works on the stored shapes (``x`` ``(B, I)``, 2-D matmuls). Under
 ``torch.vmap`` the ``vmap`` rule moves the vmapped axis of every tensor to the front, as an
@@ -37,6 +39,13 @@ import torch
 from torch import Tensor
 
 from ptsl_torchrl.modules.fused_function import FusedFunction, mm
+from ptsl_torchrl.modules.task_blocks import (
+    add_per_task,
+    per_task_matmul,
+    per_task_outer,
+    per_task_sum,
+    task_blocks,
+)
 
 __all__ = ["LayerSlots", "fused_grouped_ptsl"]
 
@@ -94,7 +103,7 @@ def _forward(
     of the features.
     """
     *lead, batch, in_dim = x.shape
-    per_task = batch // num_tasks
+    blocks = task_blocks(batch, num_tasks)
     last = len(layout) - 1
     saved: list[Tensor] = []
     fold_saved: list[Tensor] = []  # layer 0's, with task features: last in the saved list
@@ -139,7 +148,7 @@ def _forward(
                 task_bias.reshape(-1, 1, d_out),
                 projected.reshape(-1, 1, d_in),
                 task_weight.reshape(-1, d_in, d_out),
-            )  # b_j + u_j A_j
+            ).view(*lead, num_tasks, d_out)  # b_j + u_j A_j
             xd = mm(h, row_down.mT)
             saved.append(xd)
         elif slots.down >= 0:
@@ -147,11 +156,7 @@ def _forward(
             saved.append(xd)
         else:
             xd = h
-        td = torch.baddbmm(
-            task_bias.reshape(-1, 1, d_out),
-            xd.reshape(-1, per_task, d_in),
-            task_weight.reshape(-1, d_in, d_out),
-        ).view(*lead, batch, d_out)
+        td = per_task_matmul(xd, task_weight, blocks, bias=task_bias)  # ([E,] B, d_out)
         if buf is not None:
             buf[..., n_in:-1] = td
             buf[..., -1] = 1
@@ -166,7 +171,7 @@ def _forward(
             y += bias.unsqueeze(-2)
         if fold:
             # c_j over task j's block of rows, before the activation.
-            y.view(*lead, num_tasks, per_task, n_out).add_(shared_terms.unsqueeze(-2))
+            add_per_task(y, shared_terms, blocks)
             fold_saved = [row_weight, row_down, projected]
         if i == last:
             return y, saved + fold_saved
@@ -199,7 +204,7 @@ def _backward(
     detached parameters and needs the gradient of the action only.
     """
     *lead, batch, in_dim = x.shape
-    per_task = batch // num_tasks
+    blocks = task_blocks(batch, num_tasks)
     grads: list[Tensor | None] = [None] * len(params)
     if task_at is not None:
         *saved, row_weight_0, row_down_0, projected = saved
@@ -269,7 +274,7 @@ def _backward(
         grad_c = None
         if fold and (need(features_index) or need(slots.weight)):
             # The per-task terms' gradients come from per-task sums over the rows.
-            grad_c = grad_y.reshape(*lead, num_tasks, per_task, -1).sum(-2)  # ([E,] T, n_out)
+            grad_c = per_task_sum(grad_y, blocks)  # ([E,] T, n_out)
         if buf is not None:
             if need(slots.weight, slots.up, slots.bias):
                 # ([E,] n_out, n_in + D + 1): W_SH, P_up and (from the ones column) b at once.
@@ -291,14 +296,12 @@ def _backward(
                 grad_weight = _join_columns(grad_weight, mm(grad_c.mT, features), task_at)
             accumulate(slots.weight, grad_weight)
         grad_h = mm(grad_y, weight) if need_grad_h else None
-        grad_td = grad_td.reshape(-1, per_task, d_out)
-        xd_grouped = xd.reshape(-1, per_task, d_in)
         flat_task_weight = task_weight.reshape(-1, d_in, d_out)
         grad_tb = None
         if need(slots.task_bias) or fold:
-            grad_tb = grad_td.sum(-2)  # (lead T, d_out)
+            grad_tb = per_task_sum(grad_td, blocks).view(-1, d_out)  # (lead T, d_out)
         if need(slots.task_weight):
-            grad_tw = torch.bmm(xd_grouped.mT, grad_td)
+            grad_tw = per_task_outer(xd, grad_td, blocks).view(-1, d_in, d_out)
             if fold:
                 # The u_j A_j bias term: + u_j^T (sum of task j's gradient rows).
                 grad_tw.baddbmm_(projected.reshape(-1, d_in, 1), grad_tb.unsqueeze(-2))
@@ -317,7 +320,7 @@ def _backward(
                 )
         if not need_grad_h and not need(slots.down):
             break
-        grad_xd = torch.bmm(grad_td, flat_task_weight.mT).view(*lead, batch, d_in)
+        grad_xd = per_task_matmul(grad_td, task_weight.mT, blocks)  # ([E,] B, d_in)
         if slots.down >= 0:
             down = row_down_0 if fold else params[slots.down]
             if need(slots.down):
@@ -362,10 +365,10 @@ def fused_grouped_ptsl(
     task_features: Tensor | None = None,
     task_at: int = 0,
 ) -> Tensor:
-    """Run a PTSL stack on a task-grouped batch with equal per-task counts.
+    """Run a PTSL stack on a task-grouped batch (the ``grouped_task_ids`` layout).
 
     Args:
-        x: ``(B, I)``; ``B`` must be a multiple of ``num_tasks``, rows task-major. With
+        x: ``(B, I)``, rows task-major, ``B >= num_tasks``. With
             ``task_features``, the input's other columns: ``(B, I - d_z)``.
         params: the stack's distinct tensors (a shared projection once).
         layout: per layer, where its tensors are in ``params``.

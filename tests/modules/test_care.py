@@ -160,7 +160,7 @@ def test_detach_choices(mt10_embeddings):
     torch.testing.assert_close(out, enc_default(obs, task_id).detach())
 
 
-# 40: equal blocks of 4; 23: T does not divide, so the grouped path falls back to the gather.
+# 40: equal blocks of 4; 23: T does not divide (the first 3 tasks have 3 rows, the others 2).
 @pytest.mark.parametrize("batch", [40, 23])
 @pytest.mark.parametrize(
     "detach",
@@ -292,13 +292,19 @@ def _count_fused_calls(monkeypatch):
     return calls
 
 
+# Equal per-task counts, unequal ones (the first B mod T tasks have a row more: the autograd
+# ops gather by id), and one row per task.
+BATCHES = (4 * T, 4 * T + 3, T)
+
+
+@pytest.mark.parametrize("batch", BATCHES)
 @pytest.mark.parametrize("detach", list(DETACH_OPTIONS))
-def test_fused_matches_autograd(mt10_embeddings, monkeypatch, detach):
+def test_fused_matches_autograd(mt10_embeddings, monkeypatch, detach, batch):
     """The fused function against the encoder's autograd ops: output, parameter and state grads."""
     calls = _count_fused_calls(monkeypatch)
     enc = _random_encoder(mt10_embeddings, 5, **DETACH_OPTIONS[detach])
-    obs = torch.randn(4 * T, OBS, dtype=torch.float64, requires_grad=True)
-    task_id = grouped_task_ids(4 * T, T)
+    obs = torch.randn(batch, OBS, dtype=torch.float64, requires_grad=True)
+    task_id = grouped_task_ids(batch, T)
     weights = torch.linspace(0.5, 1.5, enc.out_features, dtype=torch.float64)
     results = {}
     for fused in (True, False):
@@ -317,20 +323,23 @@ def test_fused_matches_autograd(mt10_embeddings, monkeypatch, detach):
     assert results[True][0].requires_grad == results[False][0].requires_grad
     names = ["observation"] + [n for n, _ in enc.named_parameters()]
     for name, got, want in zip(names, results[True][1], results[False][1], strict=True):
-        if want is None:  # cut off by the detach: none or zero from the fused function
-            assert got is None or not got.any(), name
+        if got is None or want is None:
+            # Cut off by the detach: none, or an exact zero (through the gather's shared row
+            # table on unequal counts), the same for the optimiser.
+            assert all(g is None or not g.any() for g in (got, want)), name
         else:
             torch.testing.assert_close(got, want, msg=name)
 
 
+@pytest.mark.parametrize("batch_shape", [(T, 3), (3 * T + 4,)], ids=["equal", "unequal"])
 @pytest.mark.parametrize("detach", ["none", "state", "both"])
-def test_fused_matches_autograd_under_vmap(mt10_embeddings, monkeypatch, detach):
+def test_fused_matches_autograd_under_vmap(mt10_embeddings, monkeypatch, detach, batch_shape):
     """SACLoss's twin critics: stacked parameters under vmap, values and their gradients."""
     calls = _count_fused_calls(monkeypatch)
     encs = [_random_encoder(mt10_embeddings, s, **DETACH_OPTIONS[detach]) for s in (6, 7)]
     params, buffers = stack_module_state(encs)
-    obs = torch.randn(T, 3, OBS, dtype=torch.float64)  # a (T, P) batch shape
-    task_id = grouped_task_ids(3 * T, T).view(T, 3)
+    obs = torch.randn(*batch_shape, OBS, dtype=torch.float64)  # (T, P): a 2-D batch shape
+    task_id = grouped_task_ids(obs[..., 0].numel(), T).view(batch_shape)
 
     def call(p, b):
         return functional_call(encs[0], (p, b), (obs, task_id))
@@ -350,8 +359,8 @@ def test_fused_matches_autograd_under_vmap(mt10_embeddings, monkeypatch, detach)
     torch.testing.assert_close(results[True][0], results[False][0])
     assert results[True][0].requires_grad == results[False][0].requires_grad
     for name, got, want in zip(params, results[True][1], results[False][1], strict=True):
-        if want is None:
-            assert got is None or not got.any(), name
+        if got is None or want is None:  # cut off by the detach: none, or zeros
+            assert all(g is None or not g.any() for g in (got, want)), name
         else:
             torch.testing.assert_close(got, want, msg=name)
 
@@ -454,22 +463,23 @@ class _Split(torch.nn.Module):
         return torch.cat([e, z[task_id]], dim=-1)
 
 
+@pytest.mark.parametrize("batch", [3 * T, 3 * T + 7])
 @pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("detach", list(DETACH_OPTIONS))
-def test_forward_split_matches_forward(mt10_embeddings, monkeypatch, detach, fused):
+def test_forward_split_matches_forward(mt10_embeddings, monkeypatch, detach, fused, batch):
     """``e`` and the T task encodings apart: ``forward`` is their row-wise concatenation, and
     a loss through them gives the gradients of the same loss through ``forward``."""
     calls = _count_fused_calls(monkeypatch)
     enc = _random_encoder(mt10_embeddings, 10, **DETACH_OPTIONS[detach])
     enc.fused = fused
-    obs = torch.randn(3 * T, OBS, dtype=torch.float64, requires_grad=True)
-    task_id = grouped_task_ids(3 * T, T)
+    obs = torch.randn(batch, OBS, dtype=torch.float64, requires_grad=True)
+    task_id = grouped_task_ids(batch, T)
     inputs = [obs, *enc.parameters()]
     weights = torch.linspace(0.5, 1.5, enc.out_features, dtype=torch.float64)
     with task_grouped():
         e, z = enc.forward_split(obs, task_id)
         out = enc(obs, task_id)
-    assert e.shape == (3 * T, enc.feature_dim) and z.shape == (T, enc.task_encoding_dim)
+    assert e.shape == (batch, enc.feature_dim) and z.shape == (T, enc.task_encoding_dim)
     assert len(calls) == (2 if fused else 0)
     split_out = torch.cat([e, z[task_id]], dim=-1)
     torch.testing.assert_close(split_out, out)
@@ -487,13 +497,14 @@ def test_forward_split_matches_forward(mt10_embeddings, monkeypatch, detach, fus
             torch.testing.assert_close(g, w, msg=name)
 
 
-def test_forward_split_under_vmap(mt10_embeddings, monkeypatch):
+@pytest.mark.parametrize("batch", [2 * T, 2 * T + 3])
+def test_forward_split_under_vmap(mt10_embeddings, monkeypatch, batch):
     """SACLoss's twin critics: both outputs batched over the stacked parameters, one call."""
     calls = _count_fused_calls(monkeypatch)
     encs = [_random_encoder(mt10_embeddings, s) for s in (11, 12)]
     params, buffers = stack_module_state(encs)
-    obs = torch.randn(2 * T, OBS, dtype=torch.float64)
-    task_id = grouped_task_ids(2 * T, T)
+    obs = torch.randn(batch, OBS, dtype=torch.float64)
+    task_id = grouped_task_ids(batch, T)
     split = _Split(encs[0])
     leaves = list(params.values())
     results = {}
@@ -517,4 +528,7 @@ def test_forward_split_is_none_off_the_grouped_path(mt10_embeddings):
     obs, task_id = torch.randn(2 * T, OBS), grouped_task_ids(2 * T, T)
     assert enc.forward_split(obs, task_id) is None  # outside a task_grouped block
     with task_grouped():
-        assert enc.forward_split(obs[:-1], task_id[:-1]) is None  # T does not divide B
+        few = T - 1  # a task without a row
+        assert enc.forward_split(obs[:few], grouped_task_ids(few, T)) is None
+        e, z = enc.forward_split(obs[:-1], task_id[:-1])  # T does not divide B: still apart
+        assert e.shape == (2 * T - 1, enc.feature_dim) and z.shape == (T, enc.task_encoding_dim)

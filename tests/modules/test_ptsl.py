@@ -269,13 +269,19 @@ def _fused_and_autograd(net, x, task_id, loss_fn):
     return results[True], results[False]
 
 
+# Equal per-task counts (one block of tasks), unequal ones (two blocks: the first B mod T tasks
+# have a row more), and the fewest rows the fused stack takes (one per task).
+BATCHES = (3 * T, 3 * T + 2, T)
+
+
+@pytest.mark.parametrize("batch", BATCHES)
 @pytest.mark.parametrize("layout", sorted(FUSED_LAYOUTS))
-def test_fused_matches_autograd(layout):
+def test_fused_matches_autograd(layout, batch):
     net = _net(**FUSED_LAYOUTS[layout]).double()
-    x = torch.randn(3 * T, net.in_dim, dtype=torch.float64, requires_grad=True)
-    weights = torch.randn(3 * T, net.out_dim, dtype=torch.float64)
+    x = torch.randn(batch, net.in_dim, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(batch, net.out_dim, dtype=torch.float64)
     got, want = _fused_and_autograd(
-        net, x, grouped_task_ids(3 * T, T), lambda y: (y * weights).sum()
+        net, x, grouped_task_ids(batch, T), lambda y: (y * weights).sum()
     )
     torch.testing.assert_close(got[0], want[0])
     torch.testing.assert_close(got[1], want[1])
@@ -300,10 +306,11 @@ def test_fused_computes_only_the_gradients_asked_for():
     torch.testing.assert_close(got[1], want[1])
 
 
+@pytest.mark.parametrize("batch", [2 * T, 2 * T + 3])
 @pytest.mark.parametrize("route", ["direct", "torch"])
 @pytest.mark.parametrize("out_dim", [3, 1])
 @pytest.mark.parametrize("batched_input", [False, True])
-def test_fused_under_vmap_matches_autograd(batched_input, out_dim, route, monkeypatch):
+def test_fused_under_vmap_matches_autograd(batched_input, out_dim, route, batch, monkeypatch):
     # SACLoss's twin critics: stacked parameters, shared (or per-critic) input. ``"torch"``:
     # through torch's generic autograd.Function handler, as where the direct route is missing.
     from ptsl_torchrl.modules import fused_function, ptsl_fused
@@ -321,8 +328,8 @@ def test_fused_under_vmap_matches_autograd(batched_input, out_dim, route, monkey
     nets = [_net(seed=s, out_dim=out_dim).double() for s in range(2)]
     params, buffers = stack_module_state(nets)
     base = _net(out_dim=out_dim).double()
-    task_id = grouped_task_ids(2 * T, T)
-    shape = (2, 2 * T, DIMS["in_dim"]) if batched_input else (2 * T, DIMS["in_dim"])
+    task_id = grouped_task_ids(batch, T)
+    shape = (2, batch, DIMS["in_dim"]) if batched_input else (batch, DIMS["in_dim"])
     x = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
     results = {}
     for fused in (True, False):
@@ -488,9 +495,9 @@ def test_fused_without_grad_runs_the_stack_directly(ensemble, monkeypatch):
 def test_fused_falls_back_where_it_does_not_apply():
     x = torch.randn(2 * T + 1, DIMS["in_dim"])
     with task_grouped():
-        # Uneven per-task counts, a residual mode, fused switched off, another dispatch.
+        # Tasks without a row, a residual mode, fused switched off, another dispatch.
         for net, batch in [
-            (_net(), 2 * T + 1),
+            (_net(), T - 1),
             (_net(residual="sum"), 2 * T),
             (_net(fused=False), 2 * T),
         ]:
@@ -597,13 +604,13 @@ class _Inserted(nn.Module):
         return self.net(_with_features(x, z, task_id, self.at), task_id)
 
 
+@pytest.mark.parametrize("batch", [3 * T, 3 * T + 1])
 @pytest.mark.parametrize("at", [0, 10, 34])
 @pytest.mark.parametrize("layout", sorted(FOLD_LAYOUTS))
-def test_task_features_fold_into_the_first_layer(layout, at, fused_ptsl_task_at):
+def test_task_features_fold_into_the_first_layer(layout, at, batch, fused_ptsl_task_at):
     """Per-task input columns given once per task: the network of the full input, exactly."""
     calls = fused_ptsl_task_at
     net = _net(**FOLD_LAYOUTS[layout]).double()
-    batch = 3 * T
     x = torch.randn(batch, net.in_dim - FEATURES, dtype=torch.float64)
     z = torch.randn(T, FEATURES, dtype=torch.float64)
     weights = torch.randn(batch, net.out_dim, dtype=torch.float64)
@@ -615,15 +622,16 @@ def test_task_features_fold_into_the_first_layer(layout, at, fused_ptsl_task_at)
     _assert_same(got, want)
 
 
+@pytest.mark.parametrize("batch", [2 * T, 2 * T + 3])
 @pytest.mark.parametrize("fused", [True, False])
-def test_task_features_fold_under_vmap(fused, fused_ptsl_task_at):
+def test_task_features_fold_under_vmap(fused, batch, fused_ptsl_task_at):
     """SACLoss's twin critics: stacked parameters and per-member features, one batched call
     (``fused=False``: the rows get their copies, under vmap too)."""
     calls = fused_ptsl_task_at
     nets = [_net(seed=s, out_dim=1).double() for s in range(2)]
     params, buffers = stack_module_state(nets)
     base = _net(out_dim=1, fused=fused).double()
-    batch, at = 2 * T, 20
+    at = 20
     task_id = grouped_task_ids(batch, T)
     x = torch.randn(batch, base.in_dim - FEATURES, dtype=torch.float64, requires_grad=True)
     z = torch.randn(2, T, FEATURES, dtype=torch.float64, requires_grad=True)
@@ -662,7 +670,7 @@ def test_task_features_without_grad(fused_ptsl_task_at):
         ({"in_dim": 7}, 2 * T, None),  # no P^0_down: TS^0 reads the input
         ({"fused": False}, 2 * T, None),
         ({"residual": "sum"}, 2 * T, None),
-        ({}, 2 * T + 1, None),  # uneven per-task counts
+        ({}, T - 1, None),  # a task without a row
         ({}, 2 * T, "bucketed"),
         ({}, 2 * T, "gather"),
     ],
