@@ -34,9 +34,10 @@ from ptsl_torchrl.modules.fused_function import FusedFunction, mm
 from ptsl_torchrl.modules.task_blocks import (
     add_per_task,
     copy_per_task_,
+    join_tasks,
     per_task_matmul,
-    per_task_outer,
     per_task_sum,
+    split_rows,
     task_blocks,
 )
 
@@ -175,7 +176,7 @@ def _backward(
     grads: list[Tensor | None] = [None] * len(params)
     w_out, b_out = (params[i] for i in layout.expert_out)
     z, w, hw = saved["z"], saved["w"], saved["hw"]
-    batch, obs_dim = obs.shape[-2:]
+    *lead, batch, obs_dim = obs.shape
     blocks = task_blocks(batch, layout.num_tasks)
     k, h, f = w_out.shape[-3:]
 
@@ -209,7 +210,16 @@ def _backward(
             )
             obs_aug, w_aug = saved["obs_aug"], saved["w_aug"]
             # Gradient of the scaled first layer and its bias row: (*lead, T, obs + 1, K, h).
-            grad_w_in_t = per_task_outer(obs_aug, grad_pre, blocks).unflatten(-1, (k, h))
+            grad_w_in_t = join_tasks(
+                [
+                    torch.bmm(o.mT, g)
+                    for o, g in zip(
+                        split_rows(obs_aug, blocks), split_rows(grad_pre, blocks), strict=True
+                    )
+                ],
+                blocks,
+                lead,
+            ).view(*lead, layout.num_tasks, obs_dim + 1, k, h)
             if needs_obs_grad:
                 w_in_t = w_aug[..., :obs_dim, :, :].unsqueeze(-4) * w[..., :, None, :, None]
                 w_in_t = w_in_t.flatten(-2)  # (*lead, T, obs, K h)

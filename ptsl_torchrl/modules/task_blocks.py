@@ -8,9 +8,12 @@ kernel per block: one call when ``T`` divides ``B`` (MT10 at batch 1280), two wh
 (MT50 at batch 1280, the paper's setting), never one per task.
 
 Tensors carry the rows on axis ``-2``, after any leading (ensemble) axes, ``(*lead, B, d)``;
-per-task tensors carry the tasks there, ``(*lead, T, ...)``. With a leading axis, a block of
-two is not a view of the whole (its rows are not adjacent across the ensemble members), so its
-rows are copied for the batched kernels; the copies are of the narrow per-task tensors.
+per-task tables carry the tasks after them, ``(*lead, T, ...)``. The batched kernels take a
+block as ``(lead tasks, P, d)`` (:func:`split_rows`) against ``(lead tasks, ...)`` tables
+(:func:`split_tasks`); :func:`join_rows` and :func:`join_tasks` put per-block results back
+together. With one block every step is a view, the same operations a single batched call
+needs. With two and a leading axis a block is not a view of the whole (its rows are not
+adjacent across the ensemble members), so it is copied; the copies are of narrow tensors.
 """
 
 from __future__ import annotations
@@ -25,33 +28,23 @@ __all__ = [
     "TaskBlock",
     "add_per_task",
     "copy_per_task_",
+    "join_rows",
+    "join_tasks",
     "per_task_matmul",
-    "per_task_outer",
     "per_task_sum",
+    "split_rows",
+    "split_tasks",
     "task_blocks",
 ]
 
 
 class TaskBlock(NamedTuple):
-    """Tasks ``[task_start, task_stop)``, each with ``per_task`` rows, from row ``row_start`` on."""
+    """``num_tasks`` consecutive tasks with ``per_task`` rows each, and where they sit."""
 
-    task_start: int
-    task_stop: int
-    row_start: int
-    row_stop: int
+    tasks: slice  # their task ids
+    rows: slice  # their rows
+    num_tasks: int
     per_task: int
-
-    @property
-    def num_tasks(self) -> int:
-        return self.task_stop - self.task_start
-
-    @property
-    def rows(self) -> slice:
-        return slice(self.row_start, self.row_stop)
-
-    @property
-    def tasks(self) -> slice:
-        return slice(self.task_start, self.task_stop)
 
 
 @functools.lru_cache(maxsize=64)
@@ -65,30 +58,54 @@ def task_blocks(batch: int, num_tasks: int) -> tuple[TaskBlock, ...]:
     if per_task < 1:
         raise ValueError(f"a grouped batch needs a row per task: {batch} rows, {num_tasks} tasks")
     if extra == 0:
-        return (TaskBlock(0, num_tasks, 0, batch, per_task),)
+        return (TaskBlock(slice(0, num_tasks), slice(0, batch), num_tasks, per_task),)
     head = extra * (per_task + 1)
     return (
-        TaskBlock(0, extra, 0, head, per_task + 1),
-        TaskBlock(extra, num_tasks, head, batch, per_task),
+        TaskBlock(slice(0, extra), slice(0, head), extra, per_task + 1),
+        TaskBlock(slice(extra, num_tasks), slice(head, batch), num_tasks - extra, per_task),
     )
 
 
-def _rows(x: Tensor, block: TaskBlock, whole: bool) -> Tensor:
-    """A block's rows as ``(lead tasks, P, d)`` (a view for the whole batch, else a copy)."""
-    part = x if whole else x[..., block.rows, :]
-    return part.reshape(-1, block.per_task, x.shape[-1])
+def split_rows(x: Tensor, blocks: tuple[TaskBlock, ...]) -> list[Tensor]:
+    """``x`` ``(*lead, B, d)`` as one ``(lead tasks, P, d)`` tensor per block."""
+    d = x.shape[-1]
+    if len(blocks) == 1:
+        return [x.reshape(-1, blocks[0].per_task, d)]
+    return [x[..., block.rows, :].reshape(-1, block.per_task, d) for block in blocks]
 
 
-def _block_view(x: Tensor, block: TaskBlock, whole: bool) -> Tensor:
-    """A block's rows as ``(*lead, tasks, P, d)``: always a view (splitting the row axis)."""
-    part = x if whole else x[..., block.rows, :]
-    return part.unflatten(-2, (block.num_tasks, block.per_task))
+def split_tasks(table: Tensor, blocks: tuple[TaskBlock, ...], lead: int) -> list[Tensor]:
+    """A per-task table ``(*lead, T, *rest)`` as one ``(lead tasks, *rest)`` tensor per block.
+
+    ``lead``: the number of leading axes.
+    """
+    rest = table.shape[lead + 1 :]
+    if len(blocks) == 1:
+        return [table.reshape(-1, *rest)]
+    axes = (slice(None),) * lead
+    return [table[(*axes, block.tasks)].reshape(-1, *rest) for block in blocks]
 
 
-def _tasks(table: Tensor, block: TaskBlock, whole: bool) -> Tensor:
-    """A block's per-task matrices ``(*lead, T, a, b)`` as ``(lead tasks, a, b)``."""
-    part = table if whole else table[..., block.tasks, :, :]
-    return part.reshape(-1, *table.shape[-2:])
+def join_rows(parts: list[Tensor], blocks: tuple[TaskBlock, ...], lead: tuple[int, ...]) -> Tensor:
+    """Inverse of :func:`split_rows`: ``(lead tasks, P, n)`` per block -> ``(*lead, B, n)``."""
+    n = parts[0].shape[-1]
+    if len(blocks) == 1:
+        return parts[0].view(*lead, -1, n)
+    out = parts[0].new_empty(*lead, blocks[-1].rows.stop, n)
+    for part, block in zip(parts, blocks, strict=True):
+        out[..., block.rows, :] = part.view(*lead, -1, n)
+    return out
+
+
+def join_tasks(parts: list[Tensor], blocks: tuple[TaskBlock, ...], lead: tuple[int, ...]) -> Tensor:
+    """Inverse of :func:`split_tasks`: ``(lead tasks, *rest)`` per block -> ``(lead T, *rest)``."""
+    if len(blocks) == 1:
+        return parts[0]
+    rest = parts[0].shape[1:]
+    tables = [
+        part.view(*lead, block.num_tasks, *rest) for part, block in zip(parts, blocks, strict=True)
+    ]
+    return torch.cat(tables, dim=len(lead)).view(-1, *rest)
 
 
 def per_task_matmul(
@@ -98,45 +115,30 @@ def per_task_matmul(
 
     ``bias``: ``(*lead, T, n)``, added to every row of its task inside the kernel.
     """
-    *lead, batch, _ = x.shape
-    n = weights.shape[-1]
-    whole = len(blocks) == 1
-    out = None if whole else x.new_empty(*lead, batch, n)
-    for block in blocks:
-        xs, ws = _rows(x, block, whole), _tasks(weights, block, whole)
+    if len(blocks) == 1:  # the common case, inline: one batched call
+        xs = x.reshape(-1, blocks[0].per_task, x.shape[-1])
+        ws = weights.reshape(-1, *weights.shape[-2:])
         if bias is None:
             y = torch.bmm(xs, ws)
         else:
-            b = bias if whole else bias[..., block.tasks, :]
-            y = torch.baddbmm(b.reshape(-1, 1, n), xs, ws)
-        if whole:
-            return y.view(*lead, batch, n)
-        out[..., block.rows, :] = y.view(*lead, -1, n)
-    return out
-
-
-def per_task_outer(a: Tensor, b: Tensor, blocks: tuple[TaskBlock, ...]) -> Tensor:
-    """Per task, the sum over its rows of ``a_r^T b_r``: ``(*lead, T, d_a, d_b)``.
-
-    The gradient of :func:`per_task_matmul`'s weights (``a`` its input, ``b`` the output's
-    gradient).
-    """
-    lead = a.shape[:-2]
-    whole = len(blocks) == 1
-    parts = [
-        torch.bmm(_rows(a, block, whole).mT, _rows(b, block, whole)).view(
-            *lead, block.num_tasks, a.shape[-1], b.shape[-1]
-        )
-        for block in blocks
-    ]
-    return parts[0] if whole else torch.cat(parts, dim=-3)
+            y = torch.baddbmm(bias.reshape(-1, 1, bias.shape[-1]), xs, ws)
+        return y.view(*x.shape[:-1], -1)
+    lead = x.shape[:-2]
+    xs, ws = split_rows(x, blocks), split_tasks(weights, blocks, len(lead))
+    if bias is None:
+        parts = [torch.bmm(a, w) for a, w in zip(xs, ws, strict=True)]
+    else:
+        bs = split_tasks(bias.unsqueeze(-2), blocks, len(lead))
+        parts = [torch.baddbmm(b, a, w) for b, a, w in zip(bs, xs, ws, strict=True)]
+    return join_rows(parts, blocks, lead)
 
 
 def per_task_sum(x: Tensor, blocks: tuple[TaskBlock, ...]) -> Tensor:
-    """Per task, the sum of its rows: ``(*lead, B, d) -> (*lead, T, d)``."""
+    """Per task, the sum of its rows: ``(*lead, B, d) -> (*lead, T, d)`` (``x`` may be strided)."""
     if len(blocks) == 1:
-        return _block_view(x, blocks[0], True).sum(-2)
-    return torch.cat([_block_view(x, block, False).sum(-2) for block in blocks], dim=-2)
+        return x.unflatten(-2, (blocks[0].num_tasks, -1)).sum(-2)
+    parts = [x[..., b.rows, :].unflatten(-2, (b.num_tasks, -1)).sum(-2) for b in blocks]
+    return torch.cat(parts, dim=-2)
 
 
 def add_per_task(
@@ -148,24 +150,21 @@ def add_per_task(
     """
     out = y if out is None else out
     if len(blocks) == 1:
-        whole = blocks[0]
-        rows, dest = _block_view(y, whole, True), _block_view(out, whole, True)
-        torch.add(rows, terms.unsqueeze(-2), out=dest)
+        t = blocks[0].num_tasks
+        torch.add(y.unflatten(-2, (t, -1)), terms.unsqueeze(-2), out=out.unflatten(-2, (t, -1)))
         return out
-    for block in blocks:
-        torch.add(
-            _block_view(y, block, False),
-            terms[..., block.tasks, None, :],
-            out=_block_view(out, block, False),
-        )
+    for b in blocks:
+        rows = y[..., b.rows, :].unflatten(-2, (b.num_tasks, -1))
+        dest = out[..., b.rows, :].unflatten(-2, (b.num_tasks, -1))
+        torch.add(rows, terms[..., b.tasks, None, :], out=dest)
     return out
 
 
 def copy_per_task_(out: Tensor, table: Tensor, blocks: tuple[TaskBlock, ...]) -> Tensor:
     """``out = table[task of row]`` in place: ``out`` ``(*lead, B, n)`` (a view may be strided)."""
     if len(blocks) == 1:
-        _block_view(out, blocks[0], True).copy_(table.unsqueeze(-2))
+        out.unflatten(-2, (blocks[0].num_tasks, -1)).copy_(table.unsqueeze(-2))
         return out
-    for block in blocks:
-        _block_view(out, block, False).copy_(table[..., block.tasks, None, :])
+    for b in blocks:
+        out[..., b.rows, :].unflatten(-2, (b.num_tasks, -1)).copy_(table[..., b.tasks, None, :])
     return out

@@ -11,9 +11,12 @@ from ptsl_torchrl.modules import grouped_task_ids
 from ptsl_torchrl.modules.task_blocks import (
     add_per_task,
     copy_per_task_,
+    join_rows,
+    join_tasks,
     per_task_matmul,
-    per_task_outer,
     per_task_sum,
+    split_rows,
+    split_tasks,
     task_blocks,
 )
 
@@ -25,14 +28,15 @@ def test_blocks_cover_the_grouped_layout(batch):
     ids = grouped_task_ids(batch, T)
     blocks = task_blocks(batch, T)
     assert len(blocks) == (1 if batch % T == 0 else 2)
-    assert blocks[0].task_start == 0 and blocks[-1].task_stop == T
-    assert blocks[0].row_start == 0 and blocks[-1].row_stop == batch
+    assert blocks[0].tasks.start == 0 and blocks[-1].tasks.stop == T
+    assert blocks[0].rows.start == 0 and blocks[-1].rows.stop == batch
     for block in blocks:
-        assert block.row_stop - block.row_start == block.num_tasks * block.per_task
-        want = torch.arange(block.task_start, block.task_stop).repeat_interleave(block.per_task)
+        assert block.rows.stop - block.rows.start == block.num_tasks * block.per_task
+        assert block.tasks.stop - block.tasks.start == block.num_tasks
+        want = torch.arange(block.tasks.start, block.tasks.stop).repeat_interleave(block.per_task)
         assert torch.equal(ids[block.rows], want)
     for first, second in itertools.pairwise(blocks):
-        assert first.task_stop == second.task_start and first.row_stop == second.row_start
+        assert first.tasks.stop == second.tasks.start and first.rows.stop == second.rows.start
 
 
 def test_blocks_need_a_row_per_task():
@@ -65,9 +69,18 @@ def test_operations_match_per_row_references(batch, lead):
         per_task_matmul(grad, w.mT, blocks), (grad.unsqueeze(-2) @ w_rows.mT).squeeze(-2)
     )
 
+    # Split and joined back: the identity; per block, a batched product (the weight gradient).
+    torch.testing.assert_close(join_rows(split_rows(x, blocks), blocks, lead), x)
+    torch.testing.assert_close(
+        join_tasks(split_tasks(w, blocks, len(lead)), blocks, lead), w.reshape(-1, 4, 3)
+    )
     one_hot = torch.nn.functional.one_hot(ids, T).to(x)  # (B, T)
     outer = torch.einsum("bt,...bi,...bj->...tij", one_hot, x, grad)
-    torch.testing.assert_close(per_task_outer(x, grad, blocks), outer)
+    parts = [
+        torch.bmm(a.mT, g)
+        for a, g in zip(split_rows(x, blocks), split_rows(grad, blocks), strict=True)
+    ]
+    torch.testing.assert_close(join_tasks(parts, blocks, lead), outer.reshape(-1, 4, 3))
     torch.testing.assert_close(per_task_sum(x, blocks), torch.einsum("bt,...bi->...ti", one_hot, x))
     # Column slices, as a gradient of a part of the output comes.
     wide = torch.randn(*lead, batch, 7, dtype=torch.float64, generator=g)
