@@ -34,10 +34,9 @@ from ptsl_torchrl.modules.fused_function import FusedFunction, mm
 from ptsl_torchrl.modules.task_blocks import (
     add_per_task,
     copy_per_task_,
-    join_tasks,
     per_task_matmul,
+    per_task_matmul_backward,
     per_task_sum,
-    split_rows,
     task_blocks,
 )
 
@@ -210,16 +209,9 @@ def _backward(
             )
             obs_aug, w_aug = saved["obs_aug"], saved["w_aug"]
             # Gradient of the scaled first layer and its bias row: (*lead, T, obs + 1, K, h).
-            grad_w_in_t = join_tasks(
-                [
-                    torch.bmm(o.mT, g)
-                    for o, g in zip(
-                        split_rows(obs_aug, blocks), split_rows(grad_pre, blocks), strict=True
-                    )
-                ],
-                blocks,
-                lead,
-            ).view(*lead, layout.num_tasks, obs_dim + 1, k, h)
+            grad_w_in_t = per_task_matmul_backward(
+                obs_aug, None, grad_pre, blocks, weight=True, bias=False, input=False
+            )[0].view(*lead, layout.num_tasks, obs_dim + 1, k, h)
             if needs_obs_grad:
                 w_in_t = w_aug[..., :obs_dim, :, :].unsqueeze(-4) * w[..., :, None, :, None]
                 w_in_t = w_in_t.flatten(-2)  # (*lead, T, obs, K h)

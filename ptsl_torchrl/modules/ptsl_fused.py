@@ -41,12 +41,9 @@ from torch import Tensor
 from ptsl_torchrl.modules.fused_function import FusedFunction, mm
 from ptsl_torchrl.modules.task_blocks import (
     add_per_task,
-    join_rows,
-    join_tasks,
     per_task_matmul,
+    per_task_matmul_backward,
     per_task_sum,
-    split_rows,
-    split_tasks,
     task_blocks,
 )
 
@@ -300,20 +297,17 @@ def _backward(
             accumulate(slots.weight, grad_weight)
         grad_h = mm(grad_y, weight) if need_grad_h else None
         flat_task_weight = task_weight.reshape(-1, d_in, d_out)
-        # Each block's rows as (lead tasks, P, .): one block, or two of unequal counts.
-        grad_td_blocks = split_rows(grad_td, blocks)
-        grad_tb = None
-        if need(slots.task_bias) or fold:
-            grad_tb = join_tasks(
-                [g.sum(-2) for g in grad_td_blocks], blocks, lead
-            )  # (lead T, d_out)
+        # (lead T, d_in, d_out), (lead T, d_out), ([E,] B, d_in): the task branch's gradients.
+        grad_tw, grad_tb, grad_xd = per_task_matmul_backward(
+            xd,
+            task_weight,
+            grad_td,
+            blocks,
+            weight=need(slots.task_weight),
+            bias=need(slots.task_bias) or fold,
+            input=need_grad_h or need(slots.down),
+        )
         if need(slots.task_weight):
-            xd_blocks = split_rows(xd, blocks)
-            grad_tw = join_tasks(
-                [torch.bmm(a.mT, g) for a, g in zip(xd_blocks, grad_td_blocks, strict=True)],
-                blocks,
-                lead,
-            )  # (lead T, d_in, d_out)
             if fold:
                 # The u_j A_j bias term: + u_j^T (sum of task j's gradient rows).
                 grad_tw.baddbmm_(projected.reshape(-1, d_in, 1), grad_tb.unsqueeze(-2))
@@ -330,14 +324,8 @@ def _backward(
                 grads[features_index] = mm(grad_c, params[slots.weight][..., cols]) + mm(
                     grad_u, params[slots.down][..., cols]
                 )
-        if not need_grad_h and not need(slots.down):
+        if grad_xd is None:
             break
-        weight_blocks = split_tasks(task_weight.mT, blocks, len(lead))
-        grad_xd = join_rows(
-            [torch.bmm(g, w) for g, w in zip(grad_td_blocks, weight_blocks, strict=True)],
-            blocks,
-            lead,
-        )  # ([E,] B, d_in)
         if slots.down >= 0:
             down = row_down_0 if fold else params[slots.down]
             if need(slots.down):

@@ -31,6 +31,7 @@ __all__ = [
     "join_rows",
     "join_tasks",
     "per_task_matmul",
+    "per_task_matmul_backward",
     "per_task_sum",
     "split_rows",
     "split_tasks",
@@ -131,6 +132,48 @@ def per_task_matmul(
         bs = split_tasks(bias.unsqueeze(-2), blocks, len(lead))
         parts = [torch.baddbmm(b, a, w) for b, a, w in zip(bs, xs, ws, strict=True)]
     return join_rows(parts, blocks, lead)
+
+
+def per_task_matmul_backward(
+    x: Tensor,
+    weights: Tensor | None,
+    grad: Tensor,
+    blocks: tuple[TaskBlock, ...],
+    *,
+    weight: bool,
+    bias: bool,
+    input: bool,
+) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+    """The gradients of :func:`per_task_matmul` asked for, from the output's gradient ``grad``.
+
+    ``weights`` is only read for the input's gradient (it may be None without it).
+
+    Returns:
+        The weights' ``(lead T, d, n)``, the bias's ``(lead T, n)`` and the input's
+        ``(*lead, B, d)`` gradient, each None unless asked for.
+    """
+    lead = x.shape[:-2]
+    d, n = x.shape[-1], grad.shape[-1]
+    if len(blocks) == 1:  # the common case, inline: one batched call per gradient
+        per_task = blocks[0].per_task
+        g = grad.reshape(-1, per_task, n)
+        grad_w = torch.bmm(x.reshape(-1, per_task, d).mT, g) if weight else None
+        grad_b = g.sum(-2) if bias else None
+        grad_x = None
+        if input:
+            grad_x = torch.bmm(g, weights.reshape(-1, d, n).mT).view(*lead, -1, d)
+        return grad_w, grad_b, grad_x
+    gs = split_rows(grad, blocks)
+    grad_w = grad_b = grad_x = None
+    if weight:
+        parts = [torch.bmm(a.mT, g) for a, g in zip(split_rows(x, blocks), gs, strict=True)]
+        grad_w = join_tasks(parts, blocks, lead)
+    if bias:
+        grad_b = join_tasks([g.sum(-2) for g in gs], blocks, lead)
+    if input:
+        ws = split_tasks(weights.mT, blocks, len(lead))
+        grad_x = join_rows([torch.bmm(g, w) for g, w in zip(gs, ws, strict=True)], blocks, lead)
+    return grad_w, grad_b, grad_x
 
 
 def per_task_sum(x: Tensor, blocks: tuple[TaskBlock, ...]) -> Tensor:

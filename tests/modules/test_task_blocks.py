@@ -14,6 +14,7 @@ from ptsl_torchrl.modules.task_blocks import (
     join_rows,
     join_tasks,
     per_task_matmul,
+    per_task_matmul_backward,
     per_task_sum,
     split_rows,
     split_tasks,
@@ -98,3 +99,23 @@ def test_operations_match_per_row_references(batch, lead):
     assert not out[..., [0, 4, 5, 6]].any()
     copy_per_task_(out[..., 4:], b, blocks)
     torch.testing.assert_close(out[..., 4:], b_rows)
+
+
+@pytest.mark.parametrize("lead", [(), (2,)], ids=["plain", "ensemble"])
+@pytest.mark.parametrize("batch", [3 * T, 3 * T + 2])
+def test_matmul_backward_matches_autograd(batch, lead):
+    g = torch.Generator().manual_seed(1)
+    blocks = task_blocks(batch, T)
+    x = torch.randn(*lead, batch, 4, dtype=torch.float64, generator=g, requires_grad=True)
+    w = torch.randn(*lead, T, 4, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    b = torch.randn(*lead, T, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    grad = torch.randn(*lead, batch, 3, dtype=torch.float64, generator=g)
+    want = torch.autograd.grad(per_task_matmul(x, w, blocks, bias=b), (w, b, x), grad)
+    got = per_task_matmul_backward(x, w, grad, blocks, weight=True, bias=True, input=True)
+    torch.testing.assert_close(got[0], want[0].reshape(-1, 4, 3))
+    torch.testing.assert_close(got[1], want[1].reshape(-1, 3))
+    torch.testing.assert_close(got[2], want[2])
+    # Only what is asked for; the weights are not read without the input's gradient.
+    only = per_task_matmul_backward(x, None, grad, blocks, weight=False, bias=True, input=False)
+    assert only[0] is None and only[2] is None
+    torch.testing.assert_close(only[1], want[1].reshape(-1, 3))
