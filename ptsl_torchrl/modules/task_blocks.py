@@ -75,15 +75,14 @@ def split_rows(x: Tensor, blocks: tuple[TaskBlock, ...]) -> list[Tensor]:
     return [x[..., block.rows, :].reshape(-1, block.per_task, d) for block in blocks]
 
 
-def split_tasks(table: Tensor, blocks: tuple[TaskBlock, ...], lead: int) -> list[Tensor]:
-    """A per-task table ``(*lead, T, *rest)`` as one ``(lead tasks, *rest)`` tensor per block.
-
-    ``lead``: the number of leading axes.
-    """
-    rest = table.shape[lead + 1 :]
+def split_tasks(
+    table: Tensor, blocks: tuple[TaskBlock, ...], lead: tuple[int, ...]
+) -> list[Tensor]:
+    """A per-task table ``(*lead, T, *rest)`` as one ``(lead tasks, *rest)`` tensor per block."""
+    rest = table.shape[len(lead) + 1 :]
     if len(blocks) == 1:
         return [table.reshape(-1, *rest)]
-    axes = (slice(None),) * lead
+    axes = (slice(None),) * len(lead)
     return [table[(*axes, block.tasks)].reshape(-1, *rest) for block in blocks]
 
 
@@ -125,11 +124,11 @@ def per_task_matmul(
             y = torch.baddbmm(bias.reshape(-1, 1, bias.shape[-1]), xs, ws)
         return y.view(*x.shape[:-1], -1)
     lead = x.shape[:-2]
-    xs, ws = split_rows(x, blocks), split_tasks(weights, blocks, len(lead))
+    xs, ws = split_rows(x, blocks), split_tasks(weights, blocks, lead)
     if bias is None:
         parts = [torch.bmm(a, w) for a, w in zip(xs, ws, strict=True)]
     else:
-        bs = split_tasks(bias.unsqueeze(-2), blocks, len(lead))
+        bs = split_tasks(bias.unsqueeze(-2), blocks, lead)
         parts = [torch.baddbmm(b, a, w) for b, a, w in zip(bs, xs, ws, strict=True)]
     return join_rows(parts, blocks, lead)
 
@@ -171,7 +170,7 @@ def per_task_matmul_backward(
     if bias:
         grad_b = join_tasks([g.sum(-2) for g in gs], blocks, lead)
     if input:
-        ws = split_tasks(weights.mT, blocks, len(lead))
+        ws = split_tasks(weights.mT, blocks, lead)
         grad_x = join_rows([torch.bmm(g, w) for g, w in zip(gs, ws, strict=True)], blocks, lead)
     return grad_w, grad_b, grad_x
 

@@ -73,7 +73,7 @@ def test_operations_match_per_row_references(batch, lead):
     # Split and joined back: the identity; per block, a batched product (the weight gradient).
     torch.testing.assert_close(join_rows(split_rows(x, blocks), blocks, lead), x)
     torch.testing.assert_close(
-        join_tasks(split_tasks(w, blocks, len(lead)), blocks, lead), w.reshape(-1, 4, 3)
+        join_tasks(split_tasks(w, blocks, lead), blocks, lead), w.reshape(-1, 4, 3)
     )
     one_hot = torch.nn.functional.one_hot(ids, T).to(x)  # (B, T)
     outer = torch.einsum("bt,...bi,...bj->...tij", one_hot, x, grad)
