@@ -210,46 +210,43 @@ def _perf_usable() -> bool:
     return probe.returncode == 0
 
 
-def _run_perf_step(argv: list[str], monkeypatch) -> None:
-    monkeypatch.syspath_prepend(str(BENCHMARKS))  # it imports its sibling module_throughput
+@pytest.fixture
+def sibling_scripts(monkeypatch):
+    """For scripts that import their sibling module_throughput and set the thread count."""
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
     threads = torch.get_num_threads()
-    try:
-        _run("perf_step", argv, monkeypatch)
-    finally:
-        torch.set_num_threads(threads)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.mark.skipif(not _perf_usable(), reason="needs Linux perf, allowed to record")
-def test_perf_step_profile(capsys, monkeypatch):
+def test_perf_step_profile(capsys, monkeypatch, sibling_scripts):
     argv = ["--presets", "mtsac_mt10_v3", "--batch-size", "20", "--seconds", "1"]
-    _run_perf_step([*argv, "--threads", "1"], monkeypatch)
+    _run("perf_step", [*argv, "--threads", "1"], monkeypatch)
     out = capsys.readouterr().out
     assert "mtsac_mt10_v3: " in out and " ms/step over " in out
     assert "main    libtorch_cpu" in out
     assert "BLAS (all threads): packed sgemm " in out
 
 
-def test_perf_step_rejects_unknown_presets(capsys, monkeypatch):
+def test_perf_step_rejects_unknown_presets(capsys, monkeypatch, sibling_scripts):
     with pytest.raises(SystemExit):
-        _run_perf_step(["--presets", "mtsac_mt10_v3", "care_ptls_mt10"], monkeypatch)
+        _run("perf_step", ["--presets", "mtsac_mt10_v3", "care_ptls_mt10"], monkeypatch)
     assert "unknown presets ['care_ptls_mt10']" in capsys.readouterr().err
 
 
-def test_perf_step_says_when_perf_is_missing(monkeypatch):
+def test_perf_step_says_when_perf_is_missing(monkeypatch, sibling_scripts):
     import shutil
 
     monkeypatch.setattr(shutil, "which", lambda name: None)
     with pytest.raises(SystemExit, match="perf not found"):
-        _run_perf_step(["--presets", "mtsac_mt10_v3", "--seconds", "1"], monkeypatch)
+        _run("perf_step", ["--presets", "mtsac_mt10_v3", "--seconds", "1"], monkeypatch)
 
 
 @pytest.fixture
-def overhead_floor(monkeypatch):
-    """The overhead_floor script as a module (it imports its sibling module_throughput)."""
-    monkeypatch.syspath_prepend(str(BENCHMARKS))
-    threads = torch.get_num_threads()
-    yield _load("overhead_floor")
-    torch.set_num_threads(threads)  # main() sets it
+def overhead_floor(sibling_scripts):
+    """The overhead_floor script as a module."""
+    return _load("overhead_floor")
 
 
 def test_overhead_floor(overhead_floor, capsys):

@@ -296,7 +296,6 @@ def _backward(
                 grad_weight = _join_columns(grad_weight, mm(grad_c.mT, features), task_at)
             accumulate(slots.weight, grad_weight)
         grad_h = mm(grad_y, weight) if need_grad_h else None
-        flat_task_weight = task_weight.reshape(-1, d_in, d_out)
         # (lead T, d_in, d_out), (lead T, d_out), ([E,] B, d_in): the task branch's gradients.
         grad_tw, grad_tb, grad_xd = per_task_matmul_backward(
             xd,
@@ -316,7 +315,7 @@ def _backward(
             accumulate(slots.task_bias, grad_tb.view(params[slots.task_bias].shape))
         if fold and (need(slots.down) or need(features_index)):
             # u_j enters through b_j + u_j A_j: its gradient is task j's summed rows times A_j^T.
-            grad_u = torch.bmm(grad_tb.unsqueeze(-2), flat_task_weight.mT).view(
+            grad_u = torch.bmm(grad_tb.unsqueeze(-2), task_weight.reshape(-1, d_in, d_out).mT).view(
                 *lead, num_tasks, -1
             )
             if need(features_index):
