@@ -13,7 +13,9 @@ without the encoder's fused function (``ag-care``), and CARE+PTSL with ``--unfol
 CARE's task encoding copied onto every row of the PTSL trunks' input instead of taken once per
 task (``unfolded``; ``fold_task_encoding=False``), and with ``--torch-vmap-route`` the CARE and
 PTSL families with their fused functions taking torch's generic ``autograd.Function`` handler
-under the critics' vmap instead of the direct route (``torch-vmap``; ``DIRECT_VMAP=False``).
+under the critics' vmap instead of the direct route (``torch-vmap``; ``DIRECT_VMAP=False``), and
+with ``--python-bodies`` the same families with their fused functions' Python bodies instead
+of the compiled ones (``py-bodies``; ``ptsl_torchrl.modules.native``).
 
 Rounds interleave all configurations (every other round in reverse order) so that machine
 noise hits them alike and none always runs after the same neighbour; the best round of
@@ -29,6 +31,7 @@ benchmark.
     python benchmarks/module_throughput.py --autograd-care   # + CARE without its fused function
     python benchmarks/module_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
     python benchmarks/module_throughput.py --torch-vmap-route   # + torch's vmap handler instead
+    python benchmarks/module_throughput.py --python-bodies   # + the fused bodies in Python
     python benchmarks/module_throughput.py --families care_ptsl   # the headline's two families only
     python benchmarks/module_throughput.py --split-batch 50   # + fixed and per-row cost of each
     python benchmarks/module_throughput.py --critics separate   # two critic calls, no vmap
@@ -73,6 +76,7 @@ from ptsl_torchrl.modules import (
     PTSLBackbone,
     fused_function,
     grouped_task_ids,
+    native,
     set_task_dispatch,
     task_grouped,
 )
@@ -90,8 +94,9 @@ CARE_ARCHS = ("care", "care_ptsl")
 #: Variants of the grouped path: PTSL backbones with their plain autograd ops
 #: (``PTSLBackbone.fused``), CARE encoders with theirs (``CAREEncoder.fused``), CARE's task
 #: encoding copied onto every row of a PTSL trunk's input (``fold_task_encoding``), and the fused
-#: functions under vmap through torch's generic handler (``fused_function.DIRECT_VMAP``).
-GROUPED_VARIANTS = ("autograd", "ag-care", "unfolded", "torch-vmap")
+#: functions under vmap through torch's generic handler (``fused_function.DIRECT_VMAP``), and
+#: the fused functions' Python bodies instead of the compiled ones (``native.use_native``).
+GROUPED_VARIANTS = ("autograd", "ag-care", "unfolded", "torch-vmap", "py-bodies")
 #: Families with a fused function (CARE's, PTSL's or both).
 FUSED_ARCHS = tuple(dict.fromkeys(CARE_ARCHS + PTSL_ARCHS))
 
@@ -194,9 +199,13 @@ def make_step(
     def step() -> None:
         for p in params:
             p.grad = None
-        with task_grouped(dispatch == "grouped"), vmap_route(variant != "torch-vmap"):
+        with (
+            task_grouped(dispatch == "grouped"),
+            vmap_route(variant != "torch-vmap"),
+            native.use_native(False) if variant == "py-bodies" else contextlib.nullcontext(),
+        ):
             out = actor(obs, task_id).sum() + twin_q(obs, action, task_id)
-        out.backward()
+            out.backward()
 
     return step
 
@@ -331,6 +340,12 @@ def main() -> None:
         "through torch's generic autograd.Function handler under the critics' vmap",
     )
     parser.add_argument(
+        "--python-bodies",
+        action="store_true",
+        help="also time the grouped CARE and PTSL configs with their fused functions' Python "
+        "bodies instead of the compiled ones (a same-run before/after of the extension)",
+    )
+    parser.add_argument(
         "--critics",
         choices=CRITICS,
         default="vmap",
@@ -394,6 +409,8 @@ def main() -> None:
                 dispatches.append("unfolded")
             if arch in FUSED_ARCHS and args.torch_vmap_route:
                 dispatches.append("torch-vmap")
+            if arch in FUSED_ARCHS and args.python_bodies:
+                dispatches.append("py-bodies")
             if arch in PTSL_ARCHS:
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
@@ -455,7 +472,8 @@ def main() -> None:
         f"batch {args.batch_size}, {args.threads} threads, {args.rounds} rounds x {args.iters} "
         f"steps, {args.clock} clock, {args.observation} presets, ratios: {args.stat}"
         f"{', under memory load' if args.memory_load else ''}, {device}; forward + backward of "
-        f"actor + twin critics ({args.critics})"
+        f"actor + twin critics ({args.critics}); fused bodies: "
+        f"{'compiled' if native.available() else 'Python'}"
     )
     print(
         f"{'benchmark':9s} {'preset':14s} {'task path':9s} {'ms/step':>8s} {'median':>8s} "
@@ -508,6 +526,12 @@ def main() -> None:
             for bench in args.benchmarks
         )
         print(f"care_ptsl/mtsac ratio (torch's vmap handler): {before:.2f}")
+    if args.python_bodies:
+        before = max(
+            over((bench, "care_ptsl", "py-bodies"), (bench, BASELINE, "grouped"))
+            for bench in args.benchmarks
+        )
+        print(f"care_ptsl/mtsac ratio (Python fused bodies): {before:.2f}")
     print(f"care_ptsl/mtsac ratio: {headline:.2f}")
 
 

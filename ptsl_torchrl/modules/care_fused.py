@@ -25,11 +25,13 @@ matmuls over the stacked weights (``*lead`` below is ``()`` or ``(E,)``).
 from __future__ import annotations
 
 import contextlib
+import functools
 from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
+from ptsl_torchrl.modules import native
 from ptsl_torchrl.modules.fused_function import FusedFunction, mm
 from ptsl_torchrl.modules.task_blocks import (
     add_per_task,
@@ -249,18 +251,74 @@ def _backward(
     return grad_obs, grads
 
 
+@functools.lru_cache(maxsize=64)
+def _flat_layout(layout: CARELayout) -> tuple[tuple[int, ...], ...]:
+    """The layout as the compiled bodies take it (``csrc/fused.h``): integer tuples."""
+    flags = (
+        layout.detach_task_encoding,
+        layout.detach_task_encoding_in_attention,
+        layout.detach_state_encoding,
+    )
+    head = (
+        layout.embeddings,
+        int(layout.input_relu),
+        *layout.expert_in,
+        *layout.expert_out,
+        layout.num_tasks,
+        *(int(flag) for flag in flags),
+    )
+    task_chain = tuple(int(v) for linear in layout.task_chain for v in linear)
+    attention_chain = tuple(int(v) for linear in layout.attention_chain for v in linear)
+    return head, task_chain, attention_chain, layout.task_params, layout.attention_params
+
+
+def _run(
+    obs: Tensor, params: list[Tensor], layout: CARELayout, split: bool
+) -> tuple[Tensor | tuple[Tensor, Tensor], Any]:
+    """:func:`_forward`, compiled where the extension builds (:mod:`.native`)."""
+    ext = native.extension()
+    if ext is None:
+        return _forward(obs, params, layout, split)
+    head, task_chain, attention_chain, _, _ = _flat_layout(layout)
+    outs, saved = ext.care_forward(obs, params, head, task_chain, attention_chain, split)
+    return (tuple(outs) if split else outs[0]), saved
+
+
+def _grad(
+    grad_out: Tensor | tuple[Tensor | None, Tensor | None],
+    obs: Tensor,
+    params: list[Tensor],
+    saved: Any,
+    layout: CARELayout,
+    split: bool,
+    needs_obs_grad: bool,
+    needs_param_grad: tuple[bool, ...],
+) -> tuple[Tensor | None, list[Tensor | None]]:
+    """:func:`_backward`, compiled where the extension builds; ``saved`` is that run's."""
+    if isinstance(saved, dict):  # the Python forward's, even if switched since
+        return _backward(
+            grad_out, obs, params, saved, layout, split, needs_obs_grad, needs_param_grad
+        )
+    ext = native.built()  # the compiled forward's (its backward, even if switched off since)
+    grad_a, grad_b = grad_out if split else (grad_out, None)
+    return ext.care_backward(
+        grad_a, grad_b, obs, params, saved, *_flat_layout(layout), split, needs_obs_grad,
+        needs_param_grad,
+    )  # fmt: skip
+
+
 class _FusedGroupedCARE(FusedFunction):
     """The CARE encoder as a :class:`~ptsl_torchrl.modules.fused_function.FusedFunction`."""
 
     @staticmethod
     def run(
         obs: Tensor, params: list[Tensor], layout: CARELayout, split: bool
-    ) -> tuple[Tensor | tuple[Tensor, Tensor], dict]:
-        return _forward(obs, params, layout, split)
+    ) -> tuple[Tensor | tuple[Tensor, Tensor], Any]:
+        return _run(obs, params, layout, split)
 
     @staticmethod
     def grad(*args: Any) -> tuple[Tensor | None, list[Tensor | None]]:
-        return _backward(*args)
+        return _grad(*args)
 
 
 def fused_grouped_care(

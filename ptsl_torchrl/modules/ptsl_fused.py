@@ -33,11 +33,13 @@ ensemble axis ``E``, and runs the same code with batched matmuls over the stacke
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
+from ptsl_torchrl.modules import native
 from ptsl_torchrl.modules.fused_function import FusedFunction, mm
 from ptsl_torchrl.modules.task_blocks import (
     add_per_task,
@@ -347,6 +349,46 @@ def _backward(
     return (grad if needs_input_grad else None), grads
 
 
+@functools.lru_cache(maxsize=256)
+def _flat_layout(layout: Layout) -> tuple[int, ...]:
+    """The layout as the compiled bodies take it: six indices per layer, in ``LayerSlots`` order."""
+    return tuple(index for slots in layout for index in slots)
+
+
+def _run(
+    x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int, task_at: int | None
+) -> tuple[Tensor, list[Tensor]]:
+    """:func:`_forward`, compiled where the extension builds (:mod:`.native`)."""
+    ext = native.extension()
+    if ext is None:
+        return _forward(x, params, layout, num_tasks, task_at)
+    return ext.ptsl_forward(x, params, _flat_layout(layout), num_tasks, task_at)
+
+
+def _grad(
+    grad_out: Tensor,
+    x: Tensor,
+    params: list[Tensor],
+    saved: list[Tensor],
+    layout: Layout,
+    num_tasks: int,
+    task_at: int | None,
+    needs_input_grad: bool,
+    needs_param_grad: tuple[bool, ...],
+) -> tuple[Tensor | None, list[Tensor | None]]:
+    """:func:`_backward`, compiled where the extension is built."""
+    ext = native.extension()
+    if ext is None:
+        return _backward(
+            grad_out, x, params, saved, layout, num_tasks, task_at, needs_input_grad,
+            needs_param_grad,
+        )  # fmt: skip
+    return ext.ptsl_backward(
+        grad_out, x, params, saved, _flat_layout(layout), num_tasks, task_at, needs_input_grad,
+        needs_param_grad,
+    )  # fmt: skip
+
+
 class _FusedGroupedPTSL(FusedFunction):
     """The PTSL stack as a :class:`~ptsl_torchrl.modules.fused_function.FusedFunction`."""
 
@@ -354,11 +396,11 @@ class _FusedGroupedPTSL(FusedFunction):
     def run(
         x: Tensor, params: list[Tensor], layout: Layout, num_tasks: int, task_at: int | None
     ) -> tuple[Tensor, list[Tensor]]:
-        return _forward(x, params, layout, num_tasks, task_at)
+        return _run(x, params, layout, num_tasks, task_at)
 
     @staticmethod
     def grad(*args: Any) -> tuple[Tensor | None, list[Tensor | None]]:
-        return _backward(*args)
+        return _grad(*args)
 
 
 def fused_grouped_ptsl(

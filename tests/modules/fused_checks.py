@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from types import ModuleType
 from typing import Any
 
 import pytest
+import torch
 from torch import nn
 
 #: torch's forward-mode AD loads its jvp decompositions with torch.jit.script (torch 2.13).
@@ -39,3 +41,29 @@ def record_applications(monkeypatch: pytest.MonkeyPatch, function: type) -> list
         fused_function, "_apply_plain", lambda *a: applied.append(a[2]) or apply_plain(*a)
     )
     return applied
+
+
+def python_and_compiled(
+    monkeypatch: pytest.MonkeyPatch, module: ModuleType, run: Callable[[], Any]
+) -> tuple[Any, Any]:
+    """``run()`` on the Python bodies of a fused module (``ptsl_fused``, ``care_fused``), then
+    on the compiled ones, which must not call the Python ``_forward`` and ``_backward``."""
+    from ptsl_torchrl.modules.native import use_native
+
+    with use_native(False):
+        want = run()
+    with monkeypatch.context() as m, use_native(True):
+        for name in ("_forward", "_backward"):
+            m.setattr(module, name, lambda *a, name=name: pytest.fail(f"{name} ran"))
+        got = run()
+    return got, want
+
+
+def assert_identical(got: Sequence[Any], want: Sequence[Any]) -> None:
+    """The same kernels in the same order: equal bit for bit, not only to tolerance."""
+    assert len(got) == len(want)
+    for a, b in zip(got, want, strict=True):
+        if b is None:
+            assert a is None
+        else:
+            torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -4,10 +4,22 @@ from __future__ import annotations
 
 import pytest
 import torch
-from fused_checks import FORWARD_AD_WARNING, fused_and_autograd, record_applications
+from fused_checks import (
+    FORWARD_AD_WARNING,
+    assert_identical,
+    fused_and_autograd,
+    python_and_compiled,
+    record_applications,
+)
 from torch.func import functional_call, stack_module_state
 
-from ptsl_torchrl.modules import grouped_task_ids, set_task_dispatch, task_grouped
+from ptsl_torchrl.modules import (
+    care_fused,
+    grouped_task_ids,
+    native,
+    set_task_dispatch,
+    task_grouped,
+)
 from ptsl_torchrl.modules.care import CAREEncoder
 from ptsl_torchrl.modules.task_embeddings import load_task_embeddings, metaworld_task_names
 
@@ -287,8 +299,8 @@ def _count_fused_calls(monkeypatch):
     from ptsl_torchrl.modules import care_fused
 
     calls = []
-    forward = care_fused._forward
-    monkeypatch.setattr(care_fused, "_forward", lambda *a: calls.append(1) or forward(*a))
+    forward = care_fused._run
+    monkeypatch.setattr(care_fused, "_run", lambda *a: calls.append(1) or forward(*a))
     return calls
 
 
@@ -532,3 +544,76 @@ def test_forward_split_is_none_off_the_grouped_path(mt10_embeddings):
         assert enc.forward_split(obs[:few], grouped_task_ids(few, T)) is None
         e, z = enc.forward_split(obs[:-1], task_id[:-1])  # T does not divide B: still apart
         assert e.shape == (2 * T - 1, enc.feature_dim) and z.shape == (T, enc.task_encoding_dim)
+
+
+# ----------------------------------------------------------------------------- compiled bodies
+def _outputs_and_grads(call, leaves):
+    """``call()`` and the gradients of a weighted square sum w.r.t. ``leaves`` (None: cut off)."""
+    with task_grouped():
+        out = call()
+    if not out.requires_grad:  # fully detached
+        return (out, *(None for _ in leaves))
+    weights = torch.linspace(0.5, 1.5, out.shape[-1], dtype=out.dtype)
+    return (
+        out.detach(),
+        *torch.autograd.grad((out.pow(2) * weights).sum(), leaves, allow_unused=True),
+    )
+
+
+@pytest.mark.parametrize("split", [False, True])
+@pytest.mark.parametrize("batch", BATCHES)
+@pytest.mark.parametrize("detach", list(DETACH_OPTIONS))
+def test_compiled_bodies_match_python(
+    mt10_embeddings, monkeypatch, detach, batch, split, compiled_bodies
+):
+    enc = _random_encoder(mt10_embeddings, 5, **DETACH_OPTIONS[detach])
+    module = _Split(enc) if split else enc
+    obs = torch.randn(batch, OBS, dtype=torch.float64, requires_grad=True)
+    task_id = grouped_task_ids(batch, T)
+    leaves = [obs, *enc.parameters()]
+    got, want = python_and_compiled(
+        monkeypatch,
+        care_fused,
+        lambda: _outputs_and_grads(lambda: module(obs, task_id), leaves),
+    )
+    assert_identical(got, want)
+
+
+@pytest.mark.parametrize("split", [False, True])
+@pytest.mark.parametrize("batch_shape", [(T, 3), (3 * T + 4,)], ids=["equal", "unequal"])
+@pytest.mark.parametrize("detach", ["none", "state", "both"])
+def test_compiled_bodies_match_python_under_vmap(
+    mt10_embeddings, monkeypatch, detach, batch_shape, split, compiled_bodies
+):
+    encs = [_random_encoder(mt10_embeddings, s, **DETACH_OPTIONS[detach]) for s in (6, 7)]
+    params, buffers = stack_module_state(encs)
+    obs = torch.randn(*batch_shape, OBS, dtype=torch.float64)
+    task_id = grouped_task_ids(obs[..., 0].numel(), T).view(batch_shape)
+    module, prefix = (_Split(encs[0]), "enc.") if split else (encs[0], "")
+
+    def call(p, b):
+        state = {prefix + k: v for k, v in {**p, **b}.items()}
+        return functional_call(module, state, (obs, task_id))
+
+    def run():
+        return _outputs_and_grads(lambda: torch.vmap(call)(params, buffers), list(params.values()))
+
+    got, want = python_and_compiled(monkeypatch, care_fused, run)
+    assert_identical(got, want)
+
+
+@pytest.mark.parametrize("forward_compiled", [True, False])
+def test_a_backward_runs_the_bodies_of_its_forward(
+    mt10_embeddings, forward_compiled, compiled_bodies
+):
+    """Switched between forward and backward: the backward reads its own forward's tensors."""
+    enc = _random_encoder(mt10_embeddings, 8)
+    obs = torch.randn(2 * T, OBS, dtype=torch.float64, requires_grad=True)
+    task_id = grouped_task_ids(2 * T, T)
+    grads = {}
+    for switch in (False, True):
+        with native.use_native(forward_compiled), task_grouped():
+            out = enc(obs, task_id)
+        with native.use_native(forward_compiled != switch):
+            grads[switch] = torch.autograd.grad(out.pow(2).sum(), [obs, *enc.parameters()])
+    assert_identical(grads[True], grads[False])

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-from fused_checks import FORWARD_AD_WARNING, fused_and_autograd, record_applications
+from fused_checks import (
+    FORWARD_AD_WARNING,
+    assert_identical,
+    fused_and_autograd,
+    python_and_compiled,
+    record_applications,
+)
 from torch import nn
 from torch.func import functional_call, stack_module_state
 
@@ -12,6 +18,7 @@ from ptsl_torchrl.modules import (
     PTSLBackbone,
     grouped_task_ids,
     is_task_grouped,
+    ptsl_fused,
     set_task_dispatch,
     task_grouped,
     task_grouping_enabled,
@@ -318,13 +325,13 @@ def test_fused_under_vmap_matches_autograd(batched_input, out_dim, route, batch,
     if route == "torch":
         monkeypatch.setattr(fused_function, "DIRECT_VMAP", False)
     ensembles = []
-    forward = ptsl_fused._forward
+    forward = ptsl_fused._run
 
     def spy(x, *args):
         ensembles.append(x.shape[0])
         return forward(x, *args)
 
-    monkeypatch.setattr(ptsl_fused, "_forward", spy)
+    monkeypatch.setattr(ptsl_fused, "_run", spy)
     nets = [_net(seed=s, out_dim=out_dim).double() for s in range(2)]
     params, buffers = stack_module_state(nets)
     base = _net(out_dim=out_dim).double()
@@ -512,8 +519,8 @@ def test_fused_under_torch_func_grad(monkeypatch):
     from ptsl_torchrl.modules import ptsl_fused
 
     calls = []
-    forward = ptsl_fused._forward
-    monkeypatch.setattr(ptsl_fused, "_forward", lambda *a: calls.append(1) or forward(*a))
+    forward = ptsl_fused._run
+    monkeypatch.setattr(ptsl_fused, "_run", lambda *a: calls.append(1) or forward(*a))
     net = _net().double()
     x = torch.randn(2 * T, DIMS["in_dim"], dtype=torch.float64)
     task_id = grouped_task_ids(2 * T, T)
@@ -868,3 +875,112 @@ def test_compile_matches_eager(path, residual):
 
 if __name__ == "__main__":
     pytest.main([__file__])
+
+
+# ----------------------------------------------------------------------------- compiled bodies
+def _outputs_and_grads(net, call, inputs, loss_weights):
+    """``call(*inputs)`` and the gradients of a weighted sum w.r.t. the inputs and parameters."""
+    with task_grouped():
+        y = call(*inputs)
+    leaves = [t for t in (*inputs, *net.parameters()) if t.requires_grad]
+    grads = torch.autograd.grad((y * loss_weights).sum(), leaves) if leaves else ()
+    return (y.detach(), *grads)
+
+
+@pytest.mark.parametrize("needs", ["all", "no_input", "input_only"])
+@pytest.mark.parametrize("batch", BATCHES)
+@pytest.mark.parametrize("layout", sorted(FUSED_LAYOUTS))
+def test_compiled_bodies_match_python(layout, batch, needs, compiled_bodies, monkeypatch):
+    net = _net(**FUSED_LAYOUTS[layout]).double()
+    x = torch.randn(batch, net.in_dim, dtype=torch.float64, requires_grad=needs != "no_input")
+    net.requires_grad_(needs != "input_only")
+    weights = torch.randn(batch, net.out_dim, dtype=torch.float64)
+    task_id = grouped_task_ids(batch, T)
+    got, want = python_and_compiled(
+        monkeypatch,
+        ptsl_fused,
+        lambda: _outputs_and_grads(net, lambda x: net(x, task_id), [x], weights),
+    )
+    assert_identical(got, want)
+
+
+@pytest.mark.parametrize("batch", [3 * T, 3 * T + 1])
+@pytest.mark.parametrize("at", [0, 10, 34])
+@pytest.mark.parametrize("layout", sorted(FOLD_LAYOUTS))
+def test_compiled_bodies_match_python_with_task_features(
+    layout, at, batch, compiled_bodies, monkeypatch
+):
+    net = _net(**FOLD_LAYOUTS[layout]).double()
+    x = torch.randn(batch, net.in_dim - FEATURES, dtype=torch.float64, requires_grad=True)
+    z = torch.randn(T, FEATURES, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(batch, net.out_dim, dtype=torch.float64)
+    task_id = grouped_task_ids(batch, T)
+
+    def call(x, z):
+        return net.forward_with_task_features(x, z, task_id, at=at)
+
+    got, want = python_and_compiled(
+        monkeypatch, ptsl_fused, lambda: _outputs_and_grads(net, call, [x, z], weights)
+    )
+    assert_identical(got, want)
+
+
+@pytest.mark.parametrize("fold", [False, True])
+@pytest.mark.parametrize("batch", [2 * T, 2 * T + 3])
+@pytest.mark.parametrize("out_dim", [1, 3])
+def test_compiled_bodies_match_python_under_vmap(
+    out_dim, batch, fold, compiled_bodies, monkeypatch
+):
+    # SACLoss's twin critics: the bodies run once on the stacked parameters (an ensemble axis).
+    nets = [_net(seed=s, out_dim=out_dim).double() for s in range(2)]
+    params, buffers = stack_module_state(nets)
+    base = _net(out_dim=out_dim).double()
+    task_id = grouped_task_ids(batch, T)
+    width = base.in_dim - (FEATURES if fold else 0)
+    x = torch.randn(batch, width, dtype=torch.float64, requires_grad=True)
+    z = torch.randn(2, T, FEATURES, dtype=torch.float64, requires_grad=True)
+    leaves = [x, *params.values()] + ([z] if fold else [])
+
+    def call(p, b, z):
+        if not fold:
+            return functional_call(base, (p, b), (x, task_id))
+        state = {f"net.{k}": v for k, v in {**p, **b}.items()}
+        return functional_call(_Inserted(base, 20, fold), state, (x, z, task_id))
+
+    def run():
+        with task_grouped():
+            out = torch.vmap(call)(params, buffers, z)
+        return (out.detach(), *torch.autograd.grad(out.square().sum(), leaves))
+
+    got, want = python_and_compiled(monkeypatch, ptsl_fused, run)
+    assert_identical(got, want)
+
+
+def test_compiled_bodies_without_grad(compiled_bodies, monkeypatch):
+    net = _net()
+    x = torch.randn(2 * T + 1, net.in_dim)
+    task_id = grouped_task_ids(2 * T + 1, T)
+
+    def run():
+        with torch.no_grad(), task_grouped():
+            return (net(x, task_id),)
+
+    got, want = python_and_compiled(monkeypatch, ptsl_fused, run)
+    assert_identical(got, want)
+
+
+@pytest.mark.parametrize("forward_compiled", [True, False])
+def test_a_backward_may_switch_bodies(forward_compiled, compiled_bodies):
+    """Both forwards save the same tensors: the backward may run the other bodies."""
+    from ptsl_torchrl.modules.native import use_native
+
+    net = _net().double()
+    x = torch.randn(2 * T + 1, net.in_dim, dtype=torch.float64, requires_grad=True)
+    task_id = grouped_task_ids(2 * T + 1, T)
+    grads = {}
+    for switch in (False, True):
+        with use_native(forward_compiled), task_grouped():
+            y = net(x, task_id)
+        with use_native(forward_compiled != switch):
+            grads[switch] = torch.autograd.grad(y.square().sum(), [x, *net.parameters()])
+    assert_identical(grads[True], grads[False])
