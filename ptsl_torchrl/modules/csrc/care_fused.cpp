@@ -2,10 +2,10 @@
 //
 // The same operations in the same order as the Python bodies, which stay the reference and the
 // fallback; see there for the formulas.
+#include <tuple>
+
 #include "fused.h"
 #include "task_blocks.h"
-
-#include <tuple>
 
 namespace ptsl_native {
 
@@ -30,8 +30,8 @@ Tensor linear(const Tensor& x, const Tensor& weight, const Tensor& bias) {
 }
 
 // A small MLP on the table rows; `inputs` receives each linear's input.
-Tensor chain_forward(Tensor x, const std::vector<int64_t>& chain,
-                     const std::vector<Tensor>& params, std::vector<Tensor>& inputs) {
+Tensor chain_forward(Tensor x, const std::vector<int64_t>& chain, const std::vector<Tensor>& params,
+                     std::vector<Tensor>& inputs) {
   for (size_t i = 0; i < chain.size(); i += 3) {
     inputs.push_back(x);
     x = linear(x, params[chain[i]], params[chain[i + 1]]);
@@ -120,8 +120,8 @@ Grads care_backward(const std::optional<Tensor>& grad_a, const std::optional<Ten
                     const std::vector<int64_t>& task_chain,
                     const std::vector<int64_t>& attention_chain,
                     const std::vector<int64_t>& task_params,
-                    const std::vector<int64_t>& attention_params, bool split,
-                    bool needs_obs_grad, const std::vector<bool>& needs_param_grad) {
+                    const std::vector<int64_t>& attention_params, bool split, bool needs_obs_grad,
+                    const std::vector<bool>& needs_param_grad) {
   const Layout layout = unpack_layout(flat_layout);
   std::vector<std::optional<Tensor>> grads(params.size());
   const size_t n_task = task_chain.size() / 3, n_att = attention_chain.size() / 3;
@@ -191,8 +191,7 @@ Grads care_backward(const std::optional<Tensor>& grad_a, const std::optional<Ten
         // softmax backward
         const Tensor grad_logits = w * (grad_w - (grad_w * w).sum(-1, true));
         auto grad_za = chain_backward(grad_logits, attention_chain, params, att_inputs, logits,
-                                      grads,
-                                      z_trains && !layout.detach_task_encoding_in_attention);
+                                      grads, z_trains && !layout.detach_task_encoding_in_attention);
         if (grad_za) grad_z = grad_z ? *grad_z + *grad_za : *grad_za;
       }
     }

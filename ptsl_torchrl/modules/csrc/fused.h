@@ -13,9 +13,11 @@ namespace ptsl_native {
 using Grads = std::tuple<std::optional<at::Tensor>, std::vector<std::optional<at::Tensor>>>;
 
 // layout: six indices per layer (ptsl_fused.LayerSlots order), -1 for an absent tensor.
-std::tuple<at::Tensor, std::vector<at::Tensor>> ptsl_forward(
-    const at::Tensor& x, const std::vector<at::Tensor>& params, const std::vector<int64_t>& layout,
-    int64_t num_tasks, std::optional<int64_t> task_at);
+std::tuple<at::Tensor, std::vector<at::Tensor>> ptsl_forward(const at::Tensor& x,
+                                                             const std::vector<at::Tensor>& params,
+                                                             const std::vector<int64_t>& layout,
+                                                             int64_t num_tasks,
+                                                             std::optional<int64_t> task_at);
 
 Grads ptsl_backward(const at::Tensor& grad_out, const at::Tensor& x,
                     const std::vector<at::Tensor>& params, std::vector<at::Tensor> saved,
@@ -38,7 +40,7 @@ Grads care_backward(const std::optional<at::Tensor>& grad_a,
                     const std::vector<int64_t>& layout, const std::vector<int64_t>& task_chain,
                     const std::vector<int64_t>& attention_chain,
                     const std::vector<int64_t>& task_params,
-                    const std::vector<int64_t>& attention_params, bool split,
-                    bool needs_obs_grad, const std::vector<bool>& needs_param_grad);
+                    const std::vector<int64_t>& attention_params, bool split, bool needs_obs_grad,
+                    const std::vector<bool>& needs_param_grad);
 
 }  // namespace ptsl_native

@@ -1,4 +1,5 @@
-// The Python module of the fused stacks' compiled bodies (loaded by ptsl_torchrl/modules/native.py).
+// The Python module of the fused stacks' compiled bodies (loaded by
+// ptsl_torchrl/modules/native.py).
 #include <torch/extension.h>
 
 #include "fused.h"

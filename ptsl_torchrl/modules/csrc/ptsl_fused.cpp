@@ -4,11 +4,11 @@
 // fallback: here they cost no interpreter time and no Python argument parsing per operation.
 // The autograd plumbing (the autograd.Function, its vmap route) stays in Python; these are its
 // `run` and `grad`.
-#include "fused.h"
-#include "task_blocks.h"
-
 #include <tuple>
 #include <utility>
+
+#include "fused.h"
+#include "task_blocks.h"
 
 namespace ptsl_native {
 
@@ -47,9 +47,11 @@ Tensor join_columns(const Tensor& rows, const Tensor& cols, int64_t at) {
 
 }  // namespace
 
-std::tuple<Tensor, std::vector<Tensor>> ptsl_forward(const Tensor& x, const std::vector<Tensor>& params,
-                                                const std::vector<int64_t>& flat_layout,
-                                                int64_t num_tasks, std::optional<int64_t> task_at) {
+std::tuple<Tensor, std::vector<Tensor>> ptsl_forward(const Tensor& x,
+                                                     const std::vector<Tensor>& params,
+                                                     const std::vector<int64_t>& flat_layout,
+                                                     int64_t num_tasks,
+                                                     std::optional<int64_t> task_at) {
   const auto layout = unpack_layout(flat_layout);
   TORCH_CHECK(x.dim() == 2 || x.dim() == 3, "x is (B, I) or (E, B, I)");
   const Shape lead(x.sizes().begin(), x.sizes().end() - 2);
@@ -98,7 +100,7 @@ std::tuple<Tensor, std::vector<Tensor>> ptsl_forward(const Tensor& x, const std:
       std::tie(down_parts, down_z) = split_columns(params[slots.down], *task_at, width);
       row_down = cat_columns(down_parts);
       shared_terms = mmul(features, mT(weight_z));  // c
-      projected = mmul(features, mT(down_z));  // u
+      projected = mmul(features, mT(down_z));       // u
       Shape bias_shape = cat_shape(lead, {num_tasks, d_out});
       task_bias = at::baddbmm(task_bias.reshape({-1, 1, d_out}), projected.reshape({-1, 1, d_in}),
                               task_weight.reshape({-1, d_in, d_out}))
@@ -246,9 +248,9 @@ std::tuple<std::optional<Tensor>, std::vector<std::optional<Tensor>>> ptsl_backw
     }
     std::optional<Tensor> grad_h;
     if (need_grad_h) grad_h = mmul(grad_y, weight);
-    TaskGrads tg = per_task_matmul_backward(
-        xd, task_weight, grad_td, blocks, need1(slots.task_weight),
-        need1(slots.task_bias) || fold, need_grad_h || need1(slots.down));
+    TaskGrads tg =
+        per_task_matmul_backward(xd, task_weight, grad_td, blocks, need1(slots.task_weight),
+                                 need1(slots.task_bias) || fold, need_grad_h || need1(slots.down));
     if (need1(slots.task_weight)) {
       if (fold) tg.weight->baddbmm_(projected.reshape({-1, d_in, 1}), tg.bias->unsqueeze(-2));
       accumulate(slots.task_weight, tg.weight->view(task_weight.sizes()));

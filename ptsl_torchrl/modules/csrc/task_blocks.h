@@ -15,8 +15,6 @@ namespace ptsl_native {
 using at::Tensor;
 using Shape = std::vector<int64_t>;
 
-
-
 // One block of `num_tasks` consecutive tasks with `per_task` rows each (task_blocks.py).
 struct Block {
   int64_t task0, task1, row0, row1, num_tasks, per_task;
@@ -24,8 +22,8 @@ struct Block {
 
 inline std::vector<Block> task_blocks(int64_t batch, int64_t num_tasks) {
   const int64_t per_task = batch / num_tasks, extra = batch % num_tasks;
-  TORCH_CHECK(per_task >= 1, "a grouped batch needs a row per task: ", batch, " rows, ",
-              num_tasks, " tasks");
+  TORCH_CHECK(per_task >= 1, "a grouped batch needs a row per task: ", batch, " rows, ", num_tasks,
+              " tasks");
   if (extra == 0) return {{0, num_tasks, 0, batch, num_tasks, per_task}};
   const int64_t head = extra * (per_task + 1);
   return {{0, extra, 0, head, extra, per_task + 1},
@@ -65,7 +63,7 @@ inline std::vector<Tensor> split_rows(const Tensor& x, const std::vector<Block>&
 }
 
 inline std::vector<Tensor> split_tasks(const Tensor& table, const std::vector<Block>& blocks,
-                                int64_t nlead) {
+                                       int64_t nlead) {
   const Shape rest = with_front(-1, tail(table, nlead + 1));
   std::vector<Tensor> out;
   for (const auto& b : blocks) {
@@ -76,7 +74,7 @@ inline std::vector<Tensor> split_tasks(const Tensor& table, const std::vector<Bl
 }
 
 inline Tensor join_rows(const std::vector<Tensor>& parts, const std::vector<Block>& blocks,
-                 const Shape& lead) {
+                        const Shape& lead) {
   const int64_t n = parts[0].size(-1);
   const Shape shape = cat_shape(lead, {-1, n});
   if (blocks.size() == 1) return parts[0].view(shape);
@@ -88,7 +86,7 @@ inline Tensor join_rows(const std::vector<Tensor>& parts, const std::vector<Bloc
 }
 
 inline Tensor join_tasks(const std::vector<Tensor>& parts, const std::vector<Block>& blocks,
-                  const Shape& lead) {
+                         const Shape& lead) {
   if (blocks.size() == 1) return parts[0];
   const Shape rest = tail(parts[0], 1);
   std::vector<Tensor> tables;
@@ -101,8 +99,8 @@ inline Tensor join_tasks(const std::vector<Tensor>& parts, const std::vector<Blo
   return at::cat(tables, static_cast<int64_t>(lead.size())).view(with_front(-1, rest));
 }
 
-inline Tensor per_task_matmul(const Tensor& x, const Tensor& weights, const std::vector<Block>& blocks,
-                       const std::optional<Tensor>& bias) {
+inline Tensor per_task_matmul(const Tensor& x, const Tensor& weights,
+                              const std::vector<Block>& blocks, const std::optional<Tensor>& bias) {
   const Shape lead(x.sizes().begin(), x.sizes().end() - 2);
   const int64_t nlead = static_cast<int64_t>(lead.size());
   const auto xs = split_rows(x, blocks);
@@ -121,9 +119,9 @@ struct TaskGrads {
   std::optional<Tensor> weight, bias, input;
 };
 
-inline TaskGrads per_task_matmul_backward(const Tensor& x, const Tensor& weights, const Tensor& grad,
-                                   const std::vector<Block>& blocks, bool weight, bool bias,
-                                   bool input) {
+inline TaskGrads per_task_matmul_backward(const Tensor& x, const Tensor& weights,
+                                          const Tensor& grad, const std::vector<Block>& blocks,
+                                          bool weight, bool bias, bool input) {
   const Shape lead(x.sizes().begin(), x.sizes().end() - 2);
   const int64_t nlead = static_cast<int64_t>(lead.size());
   const auto gs = split_rows(grad, blocks);
