@@ -28,6 +28,7 @@ Examples::
     python benchmarks/update_throughput.py --autograd-ptsl   # + PTSL without its fused function
     python benchmarks/update_throughput.py --autograd-care   # + CARE without its fused function
     python benchmarks/update_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
+    python benchmarks/update_throughput.py --python-bodies   # + the fused bodies in Python
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from ptsl_torchrl import keys
 from ptsl_torchrl.models import ActorNetwork, QNetwork, make_qvalue_nets
-from ptsl_torchrl.modules import CAREEncoder, PTSLBackbone, grouped_task_ids
+from ptsl_torchrl.modules import CAREEncoder, PTSLBackbone, grouped_task_ids, native
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 from ptsl_torchrl.params import ACTION_DIM, PRESETS, build_preset, count_parameters
 from ptsl_torchrl.targets import make_target_updater
@@ -69,11 +70,16 @@ AUTOGRAD_CARE_MODE = "ag-care"
 #: (``fold_task_encoding=False``).
 FOLD_FAMILIES = ("care_ptsl",)
 UNFOLDED_MODE = "unfolded"
+#: Families with a fused function, timed a second time with ``--python-bodies``, in this mode:
+#: the fused functions' Python bodies instead of the compiled ones (``native.use_native``).
+FUSED_FAMILIES = ("care", "care_ptsl", "ptsl")
+PY_BODIES_MODE = "py-bodies"
 #: The eager variants, each timed for its families only and compared with the eager baseline.
 VARIANT_FAMILIES = {
     AUTOGRAD_MODE: PTSL_FAMILIES,
     AUTOGRAD_CARE_MODE: CARE_FAMILIES,
     UNFOLDED_MODE: FOLD_FAMILIES,
+    PY_BODIES_MODE: FUSED_FAMILIES,
 }
 
 
@@ -150,8 +156,8 @@ def build_case(
 
     ``mode``: ``"eager"``, ``"compiled"``, or one of the eager variants: PTSL backbones with
     their plain autograd ops (``PTSLBackbone.fused``), the CARE encoders with theirs
-    (``CAREEncoder.fused``), or CARE's task encoding copied onto every row of a PTSL trunk's
-    input (``fold_task_encoding``).
+    (``CAREEncoder.fused``), CARE's task encoding copied onto every row of a PTSL trunk's
+    input (``fold_task_encoding``), or the fused functions' Python bodies (``native``).
     """
     spec = PRESETS[preset]
     actor, qvalue = build_preset(preset)
@@ -178,6 +184,13 @@ def build_case(
         grouped=grouped,
         compile=mode == "compiled",
     )
+    if mode == PY_BODIES_MODE:
+        compiled_bodies_update = update
+
+        def update(batch: TensorDict) -> TensorDict:
+            with native.use_native(False):
+                return compiled_bodies_update(batch)
+
     batch = make_batch(preset, batch_size, device)
     return _Case(preset, mode, num_params, update, batch)
 
@@ -336,6 +349,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="also time CARE+PTSL with CARE's task encoding copied onto every row of the "
         "trunk's input (fold_task_encoding=False), interleaved with the rest",
     )
+    parser.add_argument(
+        "--python-bodies",
+        action="store_true",
+        help="also time the CARE and PTSL families with their fused functions' Python bodies "
+        "instead of the compiled ones",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
@@ -362,11 +381,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     presets = args.presets or default_presets(args.state)
     modes = ["eager"] + ["compiled"] * args.compile
     modes += [AUTOGRAD_MODE] * args.autograd_ptsl + [AUTOGRAD_CARE_MODE] * args.autograd_care
-    modes += [UNFOLDED_MODE] * args.unfolded
+    modes += [UNFOLDED_MODE] * args.unfolded + [PY_BODIES_MODE] * args.python_bodies
     print(
         f"device={device} threads={torch.get_num_threads()} batch={args.batch_size} "
         f"order={args.order} grouped={not args.no_grouped} clock={args.clock} "
-        f"torch={torch.__version__}"
+        f"torch={torch.__version__} fused_bodies="
+        f"{'compiled' if native.available() else 'Python'}"
     )
     cases = []
     for mode in modes:
@@ -439,6 +459,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.unfolded:
         value = ratio(cases, _find(cases, "care_ptsl", "MT10", UNFOLDED_MODE), args.stat)
         print(f"care_ptsl/mtsac ratio (task encoding not folded): {_fmt(value)}")
+    if args.python_bodies:
+        value = ratio(cases, _find(cases, "care_ptsl", "MT10", PY_BODIES_MODE), args.stat)
+        print(f"care_ptsl/mtsac ratio (Python fused bodies): {_fmt(value)}")
     headline = _find(cases, "care_ptsl", "MT10", "eager")
     base = _find(cases, BASELINE, "MT10", "eager")
     if args.stat == "paired" and headline is not None and base is not None:

@@ -33,11 +33,12 @@ def test_update_benchmark_with_the_autograd_paths(capsys):
     module = _load("update_throughput")
     argv = ["--presets", "mtsac_matched_mt10_v3", "care_ptsl_mt10_v3", "--batch-size", "20"]
     argv += ["--rounds", "2", "--iters", "1", "--warmup", "1", "--autograd-ptsl"]
-    argv += ["--autograd-care", "--unfolded", "--stat", "paired", "--profile"]
+    argv += ["--autograd-care", "--unfolded", "--stat", "paired", "--profile", "--python-bodies"]
     assert module.main(argv) == 0
     out = capsys.readouterr().out
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out and "op self ms" in out
-    assert "task encoding not folded" in out
+    assert "task encoding not folded" in out and "(Python fused bodies)" in out
+    assert " py-bodies " in out and "fused_bodies=" in out
     # Two rounds: the quartiles of the headline's per-round ratios come right before it.
     assert out.strip().splitlines()[-2].startswith("care_ptsl/mtsac per-round ratios: p25 ")
     assert "over 2 rounds" in out.strip().splitlines()[-2]
@@ -50,9 +51,11 @@ PAIRED = ["--stat", "paired"]
 def test_module_benchmark(capsys, monkeypatch):
     argv = ["--batch-size", "20", "--rounds", "1", "--iters", "1", "--benchmarks", "MT10"]
     argv += ["--no-gather", "--autograd-ptsl", "--autograd-care", "--unfolded"]
+    argv += ["--python-bodies"]
     _run("module_throughput", [*argv, "--torch-vmap-route", *PAIRED], monkeypatch)
     out = capsys.readouterr().out
     assert "autograd PTSL ops" in out and "autograd CARE ops" in out
+    assert "(Python fused bodies)" in out and " py-bodies " in out and "; fused bodies: " in out
     assert "torch's vmap handler" in out and " torch-vmap " in out
     assert "task encoding not folded" in out and "under memory load" not in out
     assert "care_ptsl/mtsac per-round ratios (MT10): " in out and "(one round)" in out
