@@ -45,6 +45,7 @@ LIBRARIES = {
     "libtorch_python": "torch Python bindings",
     "libc.so": "libc (malloc, memcpy)",
     "[kernel.kallsyms]": "kernel (page faults, ...)",
+    "ptsl_torchrl_native": "compiled fused bodies (C++)",
 }
 
 
