@@ -9,8 +9,9 @@ order without that cost. The Python bodies stay: they are the reference (tested 
 fallback where the extension cannot be built.
 
 The extension is built once, with torch's own JIT builder (``torch.utils.cpp_extension.load``:
-a C++ compiler and ``ninja``), into torch's extension cache (``TORCH_EXTENSIONS_DIR``, by
-default ``~/.cache/torch_extensions``); later processes load the cached build. Where the build
+a C++ compiler and ``ninja``), into a folder of torch's extension cache (``TORCH_EXTENSIONS_DIR``,
+by default ``~/.cache/torch_extensions``) named after the torch and Python versions
+(:func:`build_directory`); later processes load the cached build. Where the build
 fails (no compiler, say), one warning is logged and the Python bodies run.
 
 ``PTSL_TORCHRL_NATIVE=0`` in the environment switches the extension off before anything is
@@ -23,14 +24,17 @@ import contextlib
 import hashlib
 import logging
 import os
+import re
 import shutil
+import sys
 import threading
+import time
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
-__all__ = ["available", "built", "extension", "use_native"]
+__all__ = ["available", "build_directory", "built", "extension", "use_native"]
 
 _log = logging.getLogger(__name__)
 
@@ -43,6 +47,8 @@ SOURCES = tuple(
 NAME = "ptsl_torchrl_native"
 #: The environment variable that switches the extension off (``0``, ``false``, ``off``, ``no``).
 ENV_VAR = "PTSL_TORCHRL_NATIVE"
+#: A build lock older than this is a killed build's (a build takes about half a minute).
+STALE_LOCK_SECONDS = 15 * 60
 
 _lock = threading.Lock()
 _module: ModuleType | None = None
@@ -61,11 +67,42 @@ def _ninja_on_path() -> None:
     os.environ["PATH"] = os.pathsep.join([ninja.BIN_DIR, os.environ.get("PATH", "")])
 
 
+def build_directory() -> Path:
+    """Where the extension is built and cached: one folder per torch build and Python version.
+
+    torch's builder keys its cache on the sources and flags only; a build made against another
+    torch (another virtual env on the same machine) would not load here, so each gets its own.
+    """
+    import torch
+
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions"
+    torch_build = re.sub(r"[^A-Za-z0-9.]+", "_", torch.__version__)
+    python = f"py{sys.version_info.major}{sys.version_info.minor}"
+    return Path(root) / f"{NAME}-torch{torch_build}-{python}"
+
+
+def _clear_stale_lock(directory: Path) -> None:
+    """Remove a build lock left by a killed build, which torch's builder would wait on forever."""
+    lock = directory / "lock"
+    try:
+        age = time.time() - lock.stat().st_mtime
+    except FileNotFoundError:
+        return
+    if age > STALE_LOCK_SECONDS:
+        _log.warning("removing %s, left %.0f s ago by a build that did not finish", lock, age)
+        lock.unlink(missing_ok=True)
+
+
 def _build() -> ModuleType | None:
     from torch.utils import cpp_extension
 
     _ninja_on_path()
-    _log.info("building %s (once; cached under torch's extension directory)", NAME)
+    directory = build_directory()
+    directory.mkdir(parents=True, exist_ok=True)
+    _clear_stale_lock(directory)
+    _log.info(
+        "loading %s from %s (built there on first use, in about half a minute)", NAME, directory
+    )
     # torch rebuilds when the sources or the flags change: the headers' hash is in the flags.
     headers = sorted(SOURCES[0].parent.glob("*.h"))
     digest = hashlib.sha256(b"".join(h.read_bytes() for h in headers)).hexdigest()[:16]
@@ -74,7 +111,11 @@ def _build() -> ModuleType | None:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         module = cpp_extension.load(
-            NAME, [str(s) for s in SOURCES], extra_cflags=flags, verbose=False
+            NAME,
+            [str(s) for s in SOURCES],
+            extra_cflags=flags,
+            build_directory=str(directory),
+            verbose=False,
         )
     for w in caught:
         _log.info("while building %s: %s", NAME, w.message)

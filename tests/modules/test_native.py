@@ -6,6 +6,7 @@ import logging
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -60,3 +61,25 @@ def test_a_failed_build_falls_back_to_the_python_bodies(monkeypatch, caplog):
         y = net(x, grouped_task_ids(8, 4))
     y.sum().backward()
     assert x.grad is not None and torch.isfinite(x.grad).all()
+
+
+def test_each_torch_and_python_build_has_its_own_directory(monkeypatch, tmp_path):
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    directory = native.build_directory()
+    assert directory.parent == tmp_path
+    assert directory.name.startswith(native.NAME)
+    assert torch.__version__.split("+")[0] in directory.name
+    assert f"py{sys.version_info.major}{sys.version_info.minor}" in directory.name
+
+
+def test_a_killed_builds_lock_is_removed_and_a_live_one_kept(tmp_path, caplog):
+    lock = tmp_path / "lock"
+    lock.touch()
+    native._clear_stale_lock(tmp_path)  # a build in progress: waited on, as torch does
+    assert lock.exists()
+    old = time.time() - native.STALE_LOCK_SECONDS - 60
+    os.utime(lock, (old, old))
+    with caplog.at_level(logging.WARNING, logger=native.__name__):
+        native._clear_stale_lock(tmp_path)
+    assert not lock.exists() and "did not finish" in caplog.text
+    native._clear_stale_lock(tmp_path)  # no lock: nothing to do
