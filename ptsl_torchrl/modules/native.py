@@ -1,12 +1,13 @@
 """The fused stacks' bodies compiled as a torch C++ extension, built on first use.
 
-The fused PTSL stack (:mod:`~ptsl_torchrl.modules.ptsl_fused`) runs a few hundred small tensor
-operations per step: views, slices, concatenations and per-task products on top of the large
-GEMMs. From Python each pays the interpreter and the binding's argument parsing, and on a CPU
-that serial time is a visible share of a step (the other threads wait for it). The same bodies
-written against ATen (``csrc/*.cpp``, next to this file) run the same operations in the same
-order without that cost. The Python bodies stay: they are the reference (tested equal), and the
-fallback where the extension cannot be built.
+The fused stacks (:mod:`~ptsl_torchrl.modules.ptsl_fused`,
+:mod:`~ptsl_torchrl.modules.care_fused`) run a few hundred small tensor operations per step:
+views, slices, concatenations and per-task products on top of the large GEMMs. From Python
+each pays the interpreter and the binding's argument parsing, and on a CPU that serial time is
+a visible share of a step (the other threads wait for it). The same bodies written against
+ATen (``csrc/*.cpp``, next to this file) run the same operations in the same order without
+that cost. The Python bodies stay: they are the reference (tested equal), and the fallback
+where the extension cannot be built.
 
 The extension is built once, with torch's own JIT builder (``torch.utils.cpp_extension.load``:
 a C++ compiler and ``ninja``), into a folder of torch's extension cache (``TORCH_EXTENSIONS_DIR``,
@@ -45,15 +46,30 @@ SOURCES = tuple(
 )
 #: Its module name (torch versions the build by the sources' hash under this name).
 NAME = "ptsl_torchrl_native"
-#: The environment variable that switches the extension off (``0``, ``false``, ``off``, ``no``).
+#: The environment variable that switches the extension off (``0``, ``false``, ``off``, ``no``)
+#: or on (``1``, ``true``, ``on``, ``yes``, or unset: the default).
 ENV_VAR = "PTSL_TORCHRL_NATIVE"
+_ENV_VALUES = {"0": False, "false": False, "off": False, "no": False}
+_ENV_VALUES |= {"1": True, "true": True, "on": True, "yes": True, "": True}
 #: A build lock older than this is a killed build's (a build takes about half a minute).
 STALE_LOCK_SECONDS = 15 * 60
 
 _lock = threading.Lock()
 _module: ModuleType | None = None
 _failed = False
-_enabled = os.environ.get(ENV_VAR, "1").strip().lower() not in {"0", "false", "off", "no"}
+
+
+def _enabled_by_environment() -> bool:
+    value = os.environ.get(ENV_VAR, "").strip().lower()
+    if value not in _ENV_VALUES:
+        raise ValueError(
+            f"{ENV_VAR} must be one of {sorted(v for v in _ENV_VALUES if v)} or unset, "
+            f"got {os.environ[ENV_VAR]!r}"
+        )
+    return _ENV_VALUES[value]
+
+
+_enabled = _enabled_by_environment()
 
 
 def _ninja_on_path() -> None:

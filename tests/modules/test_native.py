@@ -83,3 +83,12 @@ def test_a_killed_builds_lock_is_removed_and_a_live_one_kept(tmp_path, caplog):
         native._clear_stale_lock(tmp_path)
     assert not lock.exists() and "did not finish" in caplog.text
     native._clear_stale_lock(tmp_path)  # no lock: nothing to do
+
+
+def test_a_bad_environment_value_is_a_clear_error(monkeypatch):
+    monkeypatch.setenv(native.ENV_VAR, "maybe")
+    with pytest.raises(ValueError, match="PTSL_TORCHRL_NATIVE must be one of"):
+        native._enabled_by_environment()
+    for value, enabled in [("0", False), ("OFF", False), (" yes ", True), ("", True)]:
+        monkeypatch.setenv(native.ENV_VAR, value)
+        assert native._enabled_by_environment() is enabled
