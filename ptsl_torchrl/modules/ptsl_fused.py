@@ -371,22 +371,14 @@ def _grad(
     params: list[Tensor],
     saved: list[Tensor],
     layout: Layout,
-    num_tasks: int,
-    task_at: int | None,
-    needs_input_grad: bool,
-    needs_param_grad: tuple[bool, ...],
+    *rest: Any,
 ) -> tuple[Tensor | None, list[Tensor | None]]:
-    """:func:`_backward`, compiled where the extension is built."""
+    """:func:`_backward` (``rest``: its arguments after ``layout``), compiled where the extension
+    is built."""
     ext = native.extension()
     if ext is None:
-        return _backward(
-            grad_out, x, params, saved, layout, num_tasks, task_at, needs_input_grad,
-            needs_param_grad,
-        )  # fmt: skip
-    return ext.ptsl_backward(
-        grad_out, x, params, saved, _flat_layout(layout), num_tasks, task_at, needs_input_grad,
-        needs_param_grad,
-    )  # fmt: skip
+        return _backward(grad_out, x, params, saved, layout, *rest)
+    return ext.ptsl_backward(grad_out, x, params, saved, _flat_layout(layout), *rest)
 
 
 class _FusedGroupedPTSL(FusedFunction):

@@ -98,18 +98,11 @@ std::tuple<std::vector<Tensor>, std::vector<Tensor>> care_forward(
   const Tensor e_bias = mmul(w, b_out);  // the mixed output bias, per task
   saved.insert(saved.end(), {hw, obs_aug, w_aug});
   if (split) {
-    add_per_task_(e, e_bias, blocks);
+    add_per_task(e, e, e_bias, blocks);
     return {{e, z}, saved};
   }
   const Tensor out = obs.new_empty(cat_shape(lead, {batch, f + d}));
-  const Tensor out_e = out.slice(-1, 0, f);
-  for (const auto& b : blocks) {
-    const bool one = blocks.size() == 1;
-    Tensor dest = (one ? out_e : out_e.slice(-2, b.row0, b.row1)).unflatten(-2, {b.num_tasks, -1});
-    Tensor rows = (one ? e : e.slice(-2, b.row0, b.row1)).unflatten(-2, {b.num_tasks, -1});
-    Tensor terms = one ? e_bias : e_bias.slice(-2, b.task0, b.task1);
-    at::add_out(dest, rows, terms.unsqueeze(-2));
-  }
+  add_per_task(out.slice(-1, 0, f), e, e_bias, blocks);
   copy_per_task_(out.slice(-1, f), z, blocks);
   return {{out}, saved};
 }
@@ -137,19 +130,13 @@ Grads care_backward(const std::optional<Tensor>& grad_a, const std::optional<Ten
   const int64_t obs_dim = obs.size(-1);
   const auto blocks = task_blocks(obs.size(-2), layout.num_tasks);
   const int64_t k = w_out.size(-3), h = w_out.size(-2), f = w_out.size(-1);
-  auto need = [&](std::initializer_list<int64_t> indices) {
+  auto need = [&](const std::vector<int64_t>& indices) {
     for (int64_t i : indices) {
       if (needs_param_grad[i]) return true;
     }
     return false;
   };
-  auto need_any = [&](const std::vector<int64_t>& indices) {
-    for (int64_t i : indices) {
-      if (needs_param_grad[i]) return true;
-    }
-    return false;
-  };
-  const bool z_trains = !layout.detach_task_encoding && need_any(task_params);
+  const bool z_trains = !layout.detach_task_encoding && need(task_params);
   std::optional<Tensor> grad_e_rows, grad_z;
   if (split) {
     grad_e_rows = grad_a;
@@ -169,7 +156,7 @@ Grads care_backward(const std::optional<Tensor>& grad_a, const std::optional<Ten
     Tensor grad_w = mmul(grad_e_bias, mT(b_out));
     if (need({layout.out_bias})) grads[layout.out_bias] = mmul(mT(w), grad_e_bias);
     const bool att_trains =
-        need_any(attention_params) || (!layout.detach_task_encoding_in_attention && z_trains);
+        need(attention_params) || (!layout.detach_task_encoding_in_attention && z_trains);
     if (need({layout.in_weight, layout.in_bias}) || att_trains || needs_obs_grad) {
       Tensor grad_pre = mmul(g, mT(w_out.flatten(-3, -2)));
       at::threshold_backward_out(grad_pre, grad_pre, hw, 0);

@@ -131,7 +131,7 @@ std::tuple<Tensor, std::vector<Tensor>> ptsl_forward(const Tensor& x,
       y.add_(bias.unsqueeze(-2));
     }
     if (fold) {
-      add_per_task_(y, shared_terms, blocks);
+      add_per_task(y, y, shared_terms, blocks);
       fold_saved = {row_weight, row_down, projected};
     }
     if (i == last) {

@@ -155,11 +155,15 @@ inline Tensor per_task_sum(const Tensor& x, const std::vector<Block>& blocks) {
   return parts.size() == 1 ? parts[0] : at::cat(parts, -2);
 }
 
-inline void add_per_task_(Tensor& y, const Tensor& terms, const std::vector<Block>& blocks) {
+// out = y + terms[task of row] (add_per_task); `out` may be `y` or a strided view.
+inline void add_per_task(const Tensor& out, const Tensor& y, const Tensor& terms,
+                         const std::vector<Block>& blocks) {
   for (const auto& b : blocks) {
-    Tensor rows = blocks.size() == 1 ? y : y.slice(-2, b.row0, b.row1);
-    Tensor t = blocks.size() == 1 ? terms : terms.slice(-2, b.task0, b.task1);
-    rows.unflatten(-2, {b.num_tasks, -1}).add_(t.unsqueeze(-2));
+    const bool one = blocks.size() == 1;
+    Tensor dest = (one ? out : out.slice(-2, b.row0, b.row1)).unflatten(-2, {b.num_tasks, -1});
+    Tensor rows = (one ? y : y.slice(-2, b.row0, b.row1)).unflatten(-2, {b.num_tasks, -1});
+    Tensor t = one ? terms : terms.slice(-2, b.task0, b.task1);
+    at::add_out(dest, rows, t.unsqueeze(-2));
   }
 }
 
