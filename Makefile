@@ -1,21 +1,41 @@
 # Every target bootstraps .venv on first use, so a fresh machine needs no other step.
+# What it installs is the lock, requirements-lock.txt: exact versions of every package, torch's
+# CPU build included (on a CUDA machine pip takes the CUDA build of the same torch release).
 PYTHON ?= python3
 VENV ?= .venv
-# The CPU wheel on CPU machines; on a CUDA machine pip picks that build of the same version.
-TORCH ?= torch==2.13.0
+LOCK := requirements-lock.txt
+# The torch release that `make lock` locks (pip picks the CPU or CUDA build of it).
+TORCH_RELEASE ?= 2.13.0
 BIN := $(VENV)/bin
+PIP := $(BIN)/python -m pip install -q -c $(LOCK)
 ARGS ?=
 
-.PHONY: install train test test-all lint format bench
+.PHONY: install lock lock-check train test test-all lint format bench
 
-$(BIN)/.installed: pyproject.toml
+$(BIN)/.installed: pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q "$(TORCH)"
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(PIP) pip setuptools
+	$(PIP) torch
+	$(PIP) --no-build-isolation -e ".[dev]"
 	touch $@
 
 install: $(BIN)/.installed
+
+## Refresh the lock: newest versions that pyproject.toml allows, in a fresh env; then the tests.
+lock:
+	rm -rf .lock-venv
+	$(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install -q --upgrade pip setuptools
+	.lock-venv/bin/python -m pip install -q "torch==$(TORCH_RELEASE)"
+	.lock-venv/bin/python -m pip install -q -e ".[dev]"
+	.lock-venv/bin/python scripts/lock.py write .lock-venv/bin/python > $(LOCK).new
+	mv $(LOCK).new $(LOCK)
+	rm -rf .lock-venv
+	$(MAKE) test
+
+## The lock matches pyproject.toml (CI runs this).
+lock-check: install
+	$(BIN)/python scripts/lock.py check
 
 ## Short MT10 CARE+PTSL training run with evaluation and logging (minutes on a laptop CPU).
 train: install

@@ -4,6 +4,7 @@ defaults:
   - model: care_ptsl
   - algo: sac
   - logger: wandb
+  - override hydra/job_logging: stdout
   - _self_
 
 # Label of the method in run names and reports (presets set it).
@@ -20,8 +21,6 @@ checkpoint_every: 30_000
 eval_episodes: null
 # Continue a run: true (this run_dir's checkpoint) or a checkpoint path.
 resume: false
-# Stop (as if killed) right after the checkpoint at this step; for resume tests. null: never.
-halt_after_step: null
 # Stop after this many seconds of wall time, with a last evaluation. null: no limit.
 time_budget_s: null
 progress: true
@@ -29,8 +28,11 @@ threads: null
 run_name: ${preset}__${env.name}__s${seed}
 run_dir: runs/${run_name}
 
+# The run writes only into run_dir, and only once the whole config has been checked: Hydra
+# itself writes no file (no .hydra/ folder, console logging only).
 hydra:
   run:
-    dir: ${run_dir}
+    dir: .
+  output_subdir: null
   job:
     chdir: false

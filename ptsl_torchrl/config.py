@@ -1,105 +1,353 @@
-"""Checks of a training config that run before any env or network is built."""
+"""Checks of a training config that run before any env, network or file is made.
+
+Every key of every section is checked against the keys this module knows (:data:`SCHEMA`),
+including keys added with Hydra's ``+key=value``, and every value against its type and range.
+The first problem raises :class:`ConfigError`, whose message names the key and what is allowed.
+"""
 
 from __future__ import annotations
 
+import difflib
 import inspect
+import math
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
-__all__ = ["ConfigError", "validate_config"]
+__all__ = ["SCHEMA", "ConfigError", "validate_config"]
 
 
 class ConfigError(ValueError):
-    """An invalid config value; the message says which and what is allowed."""
+    """An invalid config key or value; the message says which and what is allowed."""
 
 
-def _positive_int(name: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+Check = Callable[[str, Any], None]
+
+
+# ---- value checks: each takes the key's full name and its value
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def positive_int(name: str, value: object) -> None:
+    if not _is_int(value) or value <= 0:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}")
 
 
-def _non_negative_int(name: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+def non_negative_int(name: str, value: object) -> None:
+    if not _is_int(value) or value < 0:
         raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
 
 
-def _choice(name: str, value: object, allowed: tuple[str, ...] | list[str]) -> None:
-    if value not in allowed:
-        raise ConfigError(f"{name}={value!r} is not allowed: expected one of {list(allowed)}")
+def _number(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ConfigError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
 
 
-def validate_config(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` on the first invalid value of a ``recipes/train.py`` config.
+def positive_number(name: str, value: object) -> None:
+    if not _number(name, value) > 0:
+        raise ConfigError(f"{name} must be a finite number > 0, got {value!r}")
 
-    Checks the env (benchmark / task names, goals, episode length, protocol), the model
-    (architecture name, keyword names of its builder, D < H for PTSL, embedding file), the
-    algorithm (positive step counts and rates, batch size divisible by T for task-balanced
-    batches) and the schedule (checkpoints at episode boundaries, so a resumed run continues
-    exactly).
-    """
-    from ptsl_torchrl.data import SAMPLERS, STORAGES
+
+def unit_interval(name: str, value: object) -> None:
+    if not 0 < _number(name, value) <= 1:
+        raise ConfigError(f"{name} must be in (0, 1], got {value!r}")
+
+
+def boolean(name: str, value: object) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+
+
+def text(name: str, value: object) -> None:
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{name} must be a non-empty string, got {value!r}")
+
+
+def optional(check: Check) -> Check:
+    def run(name: str, value: object) -> None:
+        if value is not None:
+            check(name, value)
+
+    return run
+
+
+def choice(*allowed: object) -> Check:
+    def run(name: str, value: object) -> None:
+        if isinstance(value, bool) or value not in allowed:
+            raise ConfigError(f"{name}={value!r} is not allowed: expected one of {list(allowed)}")
+
+    return run
+
+
+def choice_of(get_allowed: Callable[[], Sequence[str]]) -> Check:
+    """A choice whose allowed values are read from the library when the check runs."""
+
+    def run(name: str, value: object) -> None:
+        choice(*get_allowed())(name, value)
+
+    return run
+
+
+def seed(name: str, value: object) -> None:
+    if not _is_int(value) or not 0 <= value < 2**32:
+        raise ConfigError(f"{name} must be an integer in [0, 2**32), got {value!r}")
+
+
+def device(name: str, value: object) -> None:
+    import torch
+
+    text(name, value)
+    try:
+        dev = torch.device(value)
+    except (RuntimeError, ValueError):
+        raise ConfigError(
+            f"{name}={value!r} is not a device: expected 'cpu', 'cuda' or 'cuda:N'"
+        ) from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"{name}={value!r} is not supported: expected 'cpu', 'cuda' or 'cuda:N'")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"{name}={value!r} but no CUDA device is available here (torch "
+                f"{torch.__version__}); use device=cpu"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(
+                f"{name}={value!r} but this machine has {torch.cuda.device_count()} CUDA "
+                f"device(s): cuda:0 to cuda:{torch.cuda.device_count() - 1}"
+            )
+
+
+def target_entropy(name: str, value: object) -> None:
+    if value != "auto":
+        try:
+            _number(name, value)
+        except ConfigError:
+            raise ConfigError(f"{name} must be 'auto' or a finite number, got {value!r}") from None
+
+
+def resume(name: str, value: object) -> None:
+    if not isinstance(value, bool) and not (isinstance(value, str) and value):
+        raise ConfigError(f"{name} must be true, false or a checkpoint path, got {value!r}")
+
+
+def benchmark(name: str, value: object) -> None:
     from ptsl_torchrl.envs import benchmark_task_names
-    from ptsl_torchrl.envs.metaworld import (
-        GOAL_MODES,
-        MAX_PATH_LENGTH,
-        REWARD_FUNCTION_VERSIONS,
-        VECTOR_STRATEGIES,
-    )
-    from ptsl_torchrl.evaluation import PROTOCOLS
-    from ptsl_torchrl.models import ARCHS
+
+    try:
+        benchmark_task_names(_plain(value))
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"{name}: {err}") from None
+
+
+def _samplers() -> Sequence[str]:
+    from ptsl_torchrl.data import SAMPLERS
+
+    return SAMPLERS
+
+
+def _storages() -> Sequence[str]:
+    from ptsl_torchrl.data import STORAGES
+
+    return STORAGES
+
+
+def _orders() -> Sequence[str]:
     from ptsl_torchrl.update import ORDERS
 
-    env, model, algo = cfg.env, cfg.model, cfg.algo
-    # ---- env
+    return ORDERS
+
+
+def _protocols() -> Sequence[str]:
+    from ptsl_torchrl.evaluation import PROTOCOLS
+
+    return PROTOCOLS
+
+
+def _env_constant(attr: str) -> Callable[[], Sequence[str]]:
+    def get() -> Sequence[str]:
+        from ptsl_torchrl.envs import metaworld
+
+        return getattr(metaworld, attr)
+
+    return get
+
+
+#: Every key of the training config, with its check. ``model`` is checked against the
+#: keyword arguments of its architecture's builder instead (:func:`_check_model`).
+SCHEMA: dict[str, Any] = {
+    "preset": text,
+    "seed": seed,
+    "device": device,
+    "total_steps": positive_int,
+    "eval_every": non_negative_int,
+    "checkpoint_every": non_negative_int,
+    "eval_episodes": optional(positive_int),
+    "resume": resume,
+    "time_budget_s": optional(positive_number),
+    "progress": boolean,
+    "threads": optional(positive_int),
+    "run_name": text,
+    "run_dir": text,
+    "env": {
+        "name": text,
+        "benchmark": benchmark,
+        "protocol": choice_of(_protocols),
+        "goals": choice_of(_env_constant("GOAL_MODES")),
+        "max_episode_steps": positive_int,
+        "reward_function_version": choice_of(_env_constant("REWARD_FUNCTION_VERSIONS")),
+        "one_hot": boolean,
+        "normalize_reward": boolean,
+        "vector_strategy": choice_of(_env_constant("VECTOR_STRATEGIES")),
+    },
+    "algo": {
+        "gamma": unit_interval,
+        "tau": unit_interval,
+        "tau_encoder": unit_interval,
+        "actor_lr": positive_number,
+        "critic_lr": positive_number,
+        "alpha_lr": positive_number,
+        "alpha_init": positive_number,
+        "alpha_loss_form": choice("alpha", "log_alpha"),
+        "target_entropy": target_entropy,
+        "loss_function": choice("l1", "l2", "smooth_l1"),
+        "update_order": choice_of(_orders),
+        "batch_size": positive_int,
+        "buffer_size": positive_int,
+        "buffer_storage": choice_of(_storages),
+        "sampler": choice_of(_samplers),
+        "init_random_steps": non_negative_int,
+        "random_phase_burst": boolean,
+        "utd_ratio": positive_number,
+        "env_steps_per_batch": positive_int,
+        "compile": boolean,
+    },
+    "logger": {
+        "backend": choice("wandb", "csv"),
+        "mode": choice("offline", "online"),
+        "project": text,
+        "entity": optional(text),
+        "group": optional(text),
+        "log_every": positive_int,
+    },
+    "model": None,
+}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, DictConfig | ListConfig):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+def _unknown(section: str, key: str, allowed: Sequence[str]) -> ConfigError:
+    name = f"{section}.{key}" if section else key
+    close = difflib.get_close_matches(key, allowed, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return ConfigError(f"unknown config key {name!r}{hint}: allowed are {sorted(allowed)}")
+
+
+def _check_section(section: str, node: Mapping[str, Any], schema: Mapping[str, Any]) -> None:
+    for key in node:
+        if key not in schema:
+            raise _unknown(section, str(key), list(schema))
+    for key, check in schema.items():
+        name = f"{section}.{key}" if section else key
+        if key not in node:
+            raise ConfigError(f"config key {name!r} is missing")
+        if isinstance(check, dict):
+            if not isinstance(node[key], Mapping):
+                raise ConfigError(f"{name} must be a config group, got {node[key]!r}")
+            _check_section(name, node[key], check)
+        elif check is not None:
+            check(name, node[key])
+
+
+def _check_model(model: Mapping[str, Any], task_names: Sequence[str]) -> None:
+    from ptsl_torchrl.models import ARCHS
+    from ptsl_torchrl.modules.ptsl import RESIDUALS
+
+    if not isinstance(model, Mapping):
+        raise ConfigError(f"model must be a config group, got {model!r}")
+    arch = model.get("arch")
+    choice(*sorted(ARCHS))("model.arch", arch)
+    params = inspect.signature(ARCHS[arch]).parameters
+    runtime = {"num_tasks", "observation_dim", "action_dim", "task_names"}
+    accepted = [k for k in params if k not in runtime]
+    for key in model:
+        if key != "arch" and key not in accepted:
+            raise _unknown(f"model ({arch})", str(key), accepted)
+    for key, value in model.items():
+        if key == "arch":
+            continue
+        name = f"model.{key}"
+        default = params[key].default
+        if key == "residual":
+            choice(*RESIDUALS)(name, value)
+        elif key == "task_embeddings_path":
+            optional(text)(name, value)
+        elif isinstance(default, bool):
+            boolean(name, value)
+        elif _is_int(default):
+            positive_int(name, value)
+        elif isinstance(default, float):
+            positive_number(name, value)
+    hidden, ptsl_dim = model.get("hidden_dim"), model.get("ptsl_dim")
+    if hidden is not None and ptsl_dim is not None and ptsl_dim >= hidden:
+        raise ConfigError(
+            f"model.ptsl_dim (D={ptsl_dim}) must be smaller than model.hidden_dim "
+            f"(H={hidden}): the task-specific layers are a low-rank projection"
+        )
+    path = model.get("task_embeddings_path")
+    if path is not None:
+        _check_embeddings(path, task_names)
+
+
+def _check_embeddings(path: str, task_names: Sequence[str]) -> None:
+    import torch
+
+    from ptsl_torchrl.modules.task_embeddings import load_task_embeddings
+
+    if not Path(path).is_file():
+        raise ConfigError(f"model.task_embeddings_path: no such file {path!r}")
     try:
-        names = benchmark_task_names(env.benchmark)
-    except ValueError as err:
-        raise ConfigError(f"env.benchmark: {err}") from None
+        table = load_task_embeddings(task_names, path)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"model.task_embeddings_path: {err}") from None
+    if not bool(torch.isfinite(table).all()):
+        raise ConfigError(f"model.task_embeddings_path={path!r}: the vectors hold NaN or inf")
+
+
+def validate_config(cfg: DictConfig) -> list[str]:
+    """Raise :class:`ConfigError` on the first unknown key or invalid value of a
+    ``recipes/train.py`` config; returns the benchmark's task names.
+
+    Checks every key and value of every section (:data:`SCHEMA`): the env (benchmark / task
+    names, goals, episode length, protocol), the model (architecture name, keyword names and
+    values of its builder, D < H for PTSL, the embedding file and its contents), the algorithm
+    (finite positive rates, batch size divisible by T for task-balanced batches), the device,
+    seed and threads, and the schedule (checkpoints at episode boundaries, so that a resumed
+    run continues exactly).
+    """
+    from ptsl_torchrl.envs import benchmark_task_names
+    from ptsl_torchrl.envs.metaworld import MAX_PATH_LENGTH
+
+    node = {k: v for k, v in cfg.items() if k != "hydra"}
+    _check_section("", node, SCHEMA)
+    env, algo = cfg.env, cfg.algo
+    names = list(benchmark_task_names(_plain(env.benchmark)))
     num_tasks = len(names)
-    _choice("env.goals", env.goals, GOAL_MODES)
-    _choice("env.protocol", env.protocol, PROTOCOLS)
-    _choice("env.reward_function_version", env.reward_function_version, REWARD_FUNCTION_VERSIONS)
-    _choice("env.vector_strategy", env.vector_strategy, VECTOR_STRATEGIES)
-    _positive_int("env.max_episode_steps", env.max_episode_steps)
+    _check_model(_plain(cfg.model), names)
     if env.max_episode_steps > MAX_PATH_LENGTH:
         raise ConfigError(
             f"env.max_episode_steps must be <= {MAX_PATH_LENGTH}, got {env.max_episode_steps}"
         )
-    # ---- model
-    arch = model.get("arch")
-    _choice("model.arch", arch, sorted(ARCHS))
-    builder = ARCHS[arch]
-    accepted = set(inspect.signature(builder).parameters)
-    runtime = {"num_tasks", "observation_dim", "action_dim", "task_names"}
-    unknown = [k for k in model if k != "arch" and (k not in accepted or k in runtime)]
-    if unknown:
-        raise ConfigError(
-            f"model ({arch}) has unknown key(s) {unknown}: allowed are {sorted(accepted - runtime)}"
-        )
-    hidden, ptsl_dim = model.get("hidden_dim"), model.get("ptsl_dim")
-    if hidden is not None:
-        _positive_int("model.hidden_dim", hidden)
-    if ptsl_dim is not None:
-        _positive_int("model.ptsl_dim", ptsl_dim)
-        if hidden is not None and ptsl_dim >= hidden:
-            raise ConfigError(
-                f"model.ptsl_dim (D={ptsl_dim}) must be smaller than model.hidden_dim "
-                f"(H={hidden}): the task-specific layers are a low-rank projection"
-            )
-    if model.get("num_layers") is not None:
-        _positive_int("model.num_layers", model.num_layers)
-    path = model.get("task_embeddings_path")
-    if path is not None and not Path(path).is_file():
-        raise ConfigError(f"model.task_embeddings_path: no such file {path!r}")
-    # ---- algo
-    _choice("algo.sampler", algo.sampler, SAMPLERS)
-    _choice("algo.buffer_storage", algo.buffer_storage, STORAGES)
-    _choice("algo.update_order", algo.update_order, ORDERS)
-    _choice("algo.alpha_loss_form", algo.alpha_loss_form, ("alpha", "log_alpha"))
-    for name in ("batch_size", "buffer_size", "env_steps_per_batch"):
-        _positive_int(f"algo.{name}", algo[name])
-    _non_negative_int("algo.init_random_steps", algo.init_random_steps)
     if algo.sampler == "task_balanced" and algo.batch_size % num_tasks:
         raise ConfigError(
             f"algo.batch_size={algo.batch_size} is not divisible by the number of tasks "
@@ -107,23 +355,16 @@ def validate_config(cfg: DictConfig) -> None:
         )
     if algo.buffer_size < num_tasks:
         raise ConfigError(f"algo.buffer_size must be >= the number of tasks ({num_tasks})")
-    for name in ("gamma", "tau", "tau_encoder"):
-        if not 0 < float(algo[name]) <= 1:
-            raise ConfigError(f"algo.{name} must be in (0, 1], got {algo[name]!r}")
-    for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha_init", "utd_ratio"):
-        if not float(algo[name]) > 0:
-            raise ConfigError(f"algo.{name} must be > 0, got {algo[name]!r}")
-    # ---- schedule
-    _positive_int("total_steps", cfg.total_steps)
-    _non_negative_int("eval_every", cfg.eval_every)
-    _non_negative_int("checkpoint_every", cfg.checkpoint_every)
-    if cfg.eval_episodes is not None:
-        _positive_int("eval_episodes", cfg.eval_episodes)
     steps = algo.env_steps_per_batch
-    for name in ("eval_every", "checkpoint_every", "total_steps"):
-        if cfg[name] % steps:
+    for name, value in (
+        ("eval_every", cfg.eval_every),
+        ("checkpoint_every", cfg.checkpoint_every),
+        ("total_steps", cfg.total_steps),
+        ("algo.init_random_steps", algo.init_random_steps),
+    ):
+        if value % steps:
             raise ConfigError(
-                f"{name}={cfg[name]} must be a multiple of algo.env_steps_per_batch={steps}"
+                f"{name}={value} must be a multiple of algo.env_steps_per_batch={steps}"
             )
     if cfg.checkpoint_every and cfg.checkpoint_every % env.max_episode_steps:
         raise ConfigError(
@@ -131,11 +372,6 @@ def validate_config(cfg: DictConfig) -> None:
             f"env.max_episode_steps={env.max_episode_steps}: checkpoints are taken at episode "
             "boundaries so that a resumed run continues exactly"
         )
-    budget = cfg.get("time_budget_s")
-    if budget is not None and not float(budget) > 0:
-        raise ConfigError(f"time_budget_s must be > 0 seconds, got {budget!r}")
-    if cfg.halt_after_step is not None and not cfg.checkpoint_every:
-        raise ConfigError("halt_after_step needs checkpoint_every > 0")
-    _choice("logger.backend", cfg.logger.backend, ("wandb", "csv"))
-    _choice("logger.mode", cfg.logger.mode, ("offline", "online"))
-    _positive_int("logger.log_every", cfg.logger.log_every)
+    if "/" in cfg.run_name:
+        raise ConfigError(f"run_name must not contain '/', got {cfg.run_name!r}")
+    return names

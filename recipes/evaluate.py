@@ -6,7 +6,8 @@
 
 Rebuilds env and networks from ``<run_dir>/config.yaml``, loads the checkpoint (weights only:
 no pickled code runs), runs deterministic episodes and prints per-task success and return.
-Results are also written to ``<run_dir>/eval_<protocol>.json``.
+Results are also written to ``<run_dir>/eval_<protocol>.json``. The config and the checkpoint
+are checked before any env is built; a problem is one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ import sys
 from pathlib import Path
 
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from ptsl_torchrl.builders import make_agent, make_envs
-from ptsl_torchrl.checkpoint import load_checkpoint
+from ptsl_torchrl.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
+from ptsl_torchrl.config import ConfigError, device, validate_config
 from ptsl_torchrl.evaluation import PROTOCOLS, default_episodes, evaluate
 
 
@@ -32,24 +35,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default=None)
     args = parser.parse_args(argv)
 
-    config_path = args.run_dir / "config.yaml"
-    ckpt_path = args.checkpoint or args.run_dir / "checkpoint.pt"
-    for path in (config_path, ckpt_path):
-        if not path.is_file():
-            print(f"error: {path} does not exist", file=sys.stderr)
-            return 2
-    if args.episodes is not None and args.episodes < 1:
-        print("error: --episodes must be >= 1", file=sys.stderr)
+    try:
+        cfg, state = _checked_inputs(args)
+    except (ConfigError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
-    cfg = OmegaConf.load(config_path)
-    if args.device:
-        cfg.device = args.device
     protocol = args.protocol or cfg.env.protocol
+    ckpt_path = args.checkpoint or args.run_dir / "checkpoint.pt"
 
     train_env, eval_env = make_envs(cfg, protocol=protocol)
     train_env.close()
     actor, loss = make_agent(cfg, eval_env)
-    state = load_checkpoint(ckpt_path)
     loss.load_state_dict(state["loss"])
 
     episodes = args.episodes or default_episodes(protocol)
@@ -73,8 +69,36 @@ def main(argv: list[str] | None = None) -> int:
         "success": dict(zip(names, result["success"].tolist(), strict=True)),
         "return": dict(zip(names, result["return"].tolist(), strict=True)),
     }
-    (args.run_dir / f"eval_{protocol}.json").write_text(json.dumps(out, indent=2))
+    atomic_write_text(args.run_dir / f"eval_{protocol}.json", json.dumps(out, indent=2))
     return 0
+
+
+def _checked_inputs(args: argparse.Namespace):
+    """The run's config and checkpoint, both checked; raises before anything is built."""
+    config_path = args.run_dir / "config.yaml"
+    ckpt_path = args.checkpoint or args.run_dir / "checkpoint.pt"
+    if not config_path.is_file():
+        raise ConfigError(f"{config_path} does not exist: is {args.run_dir} a training run dir?")
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {args.episodes}")
+    try:
+        cfg = OmegaConf.load(config_path)
+    except (OmegaConfBaseException, OSError, ValueError) as err:
+        raise ConfigError(f"{config_path} cannot be read: {err}") from None
+    if args.device:
+        device("--device", args.device)
+        cfg.device = args.device
+    task_names = validate_config(cfg)
+    state = load_checkpoint(ckpt_path, required=("format", "run", "loss", "counters"))
+    run = state["run"]
+    model = OmegaConf.to_container(cfg.model, resolve=True)
+    if run.get("model") != model or list(run.get("task_names", [])) != task_names:
+        raise CheckpointError(
+            f"{ckpt_path} does not belong to the run in {args.run_dir}: it holds model "
+            f"{run.get('model')} on {len(run.get('task_names', []))} tasks, the run's config "
+            f"has {model} on {len(task_names)}"
+        )
+    return cfg, state
 
 
 if __name__ == "__main__":

@@ -4,14 +4,20 @@
     python recipes/train.py env=mt10 model=mtsac total_steps=20_000 logger=csv
     python recipes/train.py +experiment=care_ptsl_mt10_paper resume=true   # continue the run
 
-Reads top to bottom: validate config -> env -> modules -> loss -> optimizers -> buffer ->
-collector -> logger -> (resume) -> loop (collect, update, evaluate, checkpoint).
+Reads top to bottom: check the config (and the checkpoint to resume) -> env -> modules -> loss ->
+optimizers -> buffer -> logger -> the run's state (restored on resume) -> collector -> loop
+(collect, update, log, evaluate, checkpoint).
+
+A bad key or value stops with one line and exit code 2 before any env, network or file is made.
+SIGINT, SIGTERM and SIGUSR2 stop the run at the end of the current episode with a checkpoint;
+``resume=true`` continues it exactly.
 """
 
 from __future__ import annotations
 
-import json
 import math
+import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -22,38 +28,60 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from ptsl_torchrl.builders import make_agent, make_envs
-from ptsl_torchrl.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
+from ptsl_torchrl.checkpoint import (
+    CheckpointError,
+    atomic_write_text,
+    get_rng_state,
+    load_checkpoint,
+    remove_stale_temp_files,
+    save_checkpoint,
+    set_rng_state,
+)
 from ptsl_torchrl.config import ConfigError, validate_config
 from ptsl_torchrl.data import make_collector, make_replay_buffer
 from ptsl_torchrl.evaluation import default_episodes, evaluate, metrics_to_log
-from ptsl_torchrl.logging import make_loggers
+from ptsl_torchrl.logging import RunLogger, make_loggers, truncate_csv_logs
 from ptsl_torchrl.policies import TaskGroupedPolicy
+from ptsl_torchrl.run_state import BufferState, CollectorState, EnvState
 from ptsl_torchrl.runinfo import run_environment
+from ptsl_torchrl.signals import GracefulStop
 from ptsl_torchrl.targets import make_target_updater
 from ptsl_torchrl.update import make_sac_optimizers, make_sac_update
+
+CHECKPOINT = "checkpoint.pt"
+LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 
 
 class NonFiniteLossError(RuntimeError):
     """A loss became NaN or infinite; the last good checkpoint is kept as it was."""
 
 
-def train(cfg: DictConfig) -> dict[str, Any]:
-    """Run (or resume) one training run; returns the final metrics."""
-    # ---- config: every check runs before any env or network is built
-    validate_config(cfg)
+def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, Any]:
+    """Run (or resume) one training run; returns the final metrics.
+
+    ``halt_after_step`` stops the run right after its checkpoint at that step, as if it had been
+    killed there (for resume tests).
+    """
+    # ---- config, run dir and checkpoint: all checked before any env, network or file is made
+    task_names = validate_config(cfg)
+    num_tasks = len(task_names)
     run_dir = Path(cfg.run_dir)
-    ckpt_path = run_dir / "checkpoint.pt"
-    resume_from = _resume_path(cfg, ckpt_path)
-    if threads := cfg.get("threads"):
-        torch.set_num_threads(int(threads))
+    ckpt_path = run_dir / CHECKPOINT
+    resumed = _resume_state(cfg, run_dir, ckpt_path, task_names)
+    run_info = {"arch": cfg.model.arch, "model": _plain(cfg.model), "task_names": task_names}
+
+    if resumed is not None:
+        remove_stale_temp_files(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
     env_cfg, algo = cfg.env, cfg.algo
 
     # ---- envs: the training env and a separate eval env with the same goals
     train_env, eval_env = make_envs(cfg)
-    task_names = train_env.base_env.task_names
-    num_tasks = len(task_names)
+    eval_goals = eval_env.base_env.get_goal_state()  # every evaluation starts from these
 
     # ---- modules (actor, twin critics) and loss (targets, per-task α); optimizers; targets
     actor, loss = make_agent(cfg, train_env)
@@ -81,24 +109,12 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         device=device,
     )
 
-    # ---- resume: restore everything before the collector takes its first step
-    counters = {"env_steps": 0, "updates": 0, "updates_owed": 0.0, "wandb_id": None}
-    if resume_from is not None:
-        state = load_checkpoint(resume_from)
-        loss.load_state_dict(state["loss"])
-        optimizers.load_state_dict(state["optimizers"])
-        target_updater.load_state_dict(state["target_updater"])
-        replay_buffer.load_state_dict(state["replay_buffer"])
-        train_env.base_env.set_goal_state(state["goal_state"])
-        train_env.transform.load_state_dict(state["env_transforms"])
-        counters = dict(state["counters"])
-        if counters["env_steps"] >= cfg.total_steps:
-            raise ConfigError(
-                f"the run in {run_dir} already reached total_steps={cfg.total_steps}; raise "
-                "total_steps to continue it"
-            )
-
     # ---- logger: CSV always, wandb (offline by default) when configured
+    counters = {"env_steps": 0, "updates": 0, "updates_owed": 0.0, "wandb_id": None}
+    logged_until = -1
+    if resumed is not None:
+        counters = dict(resumed["counters"])
+        logged_until = truncate_csv_logs(run_dir / "csv", counters["env_steps"])
     meta = {
         "run_name": cfg.run_name,
         "method": cfg.preset,
@@ -117,54 +133,63 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         meta=meta,
         wandb_id=counters["wandb_id"],
     )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "run_meta.json").write_text(json.dumps(meta, indent=2))
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    logger = RunLogger(loggers, skip_until=logged_until)
+    atomic_write_text(run_dir / "run_meta.json", _json(meta))
+    atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
-    def log(metrics: dict[str, float], step: int) -> None:
-        for logger in loggers:
-            for name, value in metrics.items():
-                logger.log_scalar(name, value, step=step)
+    # ---- the run's state: one mapping, written by checkpoint() and read back on resume
+    state = {
+        "loss": loss,
+        "optimizers": optimizers,
+        "target_updater": target_updater,
+        "replay_buffer": BufferState(replay_buffer),
+        "env": EnvState(train_env),
+    }
+    if resumed is not None:
+        for name, part in state.items():
+            part.load_state_dict(resumed[name])
 
-    # ---- collector: random actions first, then the actor (grouped fast path when acting)
+    # ---- collector: random actions first, then the actor (it resets the env: after the restore)
     steps_per_batch = algo.env_steps_per_batch
-    done_steps = counters["env_steps"]
     collector = make_collector(
         train_env,
         TaskGroupedPolicy(actor),
         frames_per_batch=num_tasks * steps_per_batch,
-        total_frames=num_tasks * (cfg.total_steps - done_steps),
-        init_random_frames=num_tasks * max(0, algo.init_random_steps - done_steps),
+        total_frames=num_tasks * cfg.total_steps,
+        init_random_frames=num_tasks * algo.init_random_steps,
         device=device,
     )
-    if resume_from is not None:
-        set_rng_state(state["rng"])  # after every construction that draws random numbers
+    state["collector"] = CollectorState(collector)
+    if resumed is not None:
+        state["collector"].load_state_dict(resumed["collector"])
+        set_rng_state(resumed["rng"])  # after every construction that draws random numbers
 
     eval_episodes = cfg.eval_episodes or default_episodes(env_cfg.protocol)
+    losses = _LossAccumulator()
 
     def run_eval(step: int) -> float:
+        eval_env.base_env.set_goal_state(eval_goals)
         result = evaluate(
             actor, eval_env, episodes=eval_episodes, max_episode_steps=env_cfg.max_episode_steps
         )
-        log({**metrics_to_log(result, task_names), "train/frames": step * num_tasks}, step)
+        logger.log({**metrics_to_log(result, task_names), "train/frames": step * num_tasks}, step)
         return result["success_rate"]
 
-    def checkpoint(step: int) -> None:
+    def checkpoint(step: int, updates_owed: float) -> None:
+        losses.check_finite(step, ckpt_path)  # never save a diverged run over a good one
+        counters.update(env_steps=step, updates_owed=updates_owed)
         save_checkpoint(
             {
-                "loss": loss.state_dict(),
-                "optimizers": optimizers.state_dict(),
-                "target_updater": target_updater.state_dict(),
-                "replay_buffer": replay_buffer.state_dict(),
-                "goal_state": train_env.base_env.get_goal_state(),
-                "env_transforms": train_env.transform.state_dict(),
+                "run": run_info,
+                **{name: part.state_dict() for name, part in state.items()},
                 "rng": get_rng_state(),
-                "counters": {**counters, "env_steps": step, "updates_owed": updates_owed},
+                "counters": dict(counters),
             },
             ckpt_path,
         )
 
     # ---- loop
+    done_steps = counters["env_steps"]
     last_success = float("nan")
     if done_steps == 0 and cfg.eval_every:
         last_success = run_eval(0)  # the untrained policy comes first on every curve
@@ -175,114 +200,184 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         unit="step",
         desc=cfg.run_name,
     )
-    updates_owed = float(counters.get("updates_owed", 0.0))  # fractional updates carried over
+    updates_owed = float(counters["updates_owed"])  # fractional updates carried over
     train_metrics: dict[str, float] = {}
     start, start_step = time.perf_counter(), done_steps
-    budget = cfg.get("time_budget_s")
+    budget = cfg.time_budget_s
     step = done_steps
-    for batch in collector:
-        replay_buffer.extend(batch)
-        step += steps_per_batch
-        counters["env_steps"] = step
+    stopped_by = None
+    episode = env_cfg.max_episode_steps
+    with GracefulStop(
+        f"finishing the current episode (at most {episode} env steps), then checkpointing"
+    ) as stop:
+        for batch in collector:
+            replay_buffer.extend(batch)
+            step += steps_per_batch
 
-        # one update per vector-env step (utd_ratio), once the random phase is over
-        if step > algo.init_random_steps:
-            updates_owed += steps_per_batch * algo.utd_ratio
-            if algo.random_phase_burst and step - steps_per_batch <= algo.init_random_steps:
-                updates_owed += algo.init_random_steps
-            n_updates = math.floor(updates_owed)
-            updates_owed -= n_updates
-            for _ in range(n_updates):
-                out = update(replay_buffer.sample())
-            if n_updates:
+            # one update per vector-env step (utd_ratio), once the random phase is over
+            if step > algo.init_random_steps:
+                updates_owed += steps_per_batch * algo.utd_ratio
+                if algo.random_phase_burst and step - steps_per_batch <= algo.init_random_steps:
+                    updates_owed += algo.init_random_steps
+                n_updates = math.floor(updates_owed)
+                updates_owed -= n_updates
+                for _ in range(n_updates):
+                    losses.add(update(replay_buffer.sample()))
                 counters["updates"] += n_updates
-                train_metrics = _check_finite(out, step, ckpt_path)
 
-        if train_metrics and step % cfg.logger.log_every < steps_per_batch:
-            sps = (step - start_step) / (time.perf_counter() - start)
-            episode_success = batch["next", "success"].float().mean().item()
-            log(
-                {
-                    **train_metrics,
-                    "train/step_success": episode_success,
-                    "train/updates": counters["updates"],
-                    "train/frames": step * num_tasks,
-                    "time/sps": sps,
-                },
-                step,
-            )
-        out_of_time = budget is not None and time.perf_counter() - start > budget
-        if (cfg.eval_every and step % cfg.eval_every == 0) or (out_of_time and cfg.eval_every):
-            last_success = run_eval(step)
-        if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
-            checkpoint(step)
-            if cfg.halt_after_step is not None and step >= cfg.halt_after_step:
+            if step % cfg.logger.log_every < steps_per_batch and losses:
+                train_metrics = losses.pop_means(step, ckpt_path)
+                logger.log(
+                    {
+                        **train_metrics,
+                        "train/step_success": batch["next", "success"].float().mean().item(),
+                        "train/updates": counters["updates"],
+                        "train/frames": step * num_tasks,
+                        "time/sps": (step - start_step) / (time.perf_counter() - start),
+                    },
+                    step,
+                )
+            out_of_time = budget is not None and time.perf_counter() - start > budget
+            if cfg.eval_every and (step % cfg.eval_every == 0 or out_of_time):
+                last_success = run_eval(step)
+            at_boundary = step % episode == 0
+            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
+                stop.signal and at_boundary
+            ):
+                checkpoint(step, updates_owed)
+                if halt_after_step is not None and step >= halt_after_step:
+                    break
+            if stop.signal and at_boundary:
+                stopped_by = stop.signal.name
                 break
-        if out_of_time:
-            break
-        bar.update(steps_per_batch)
-        bar.set_postfix(
-            frames=step * num_tasks,
-            success=f"{last_success:.2f}",
-            sps=f"{(step - start_step) / (time.perf_counter() - start):.0f}",
-        )
+            if out_of_time:
+                break
+            bar.update(steps_per_batch)
+            bar.set_postfix(
+                frames=step * num_tasks,
+                success=f"{last_success:.2f}",
+                sps=f"{(step - start_step) / (time.perf_counter() - start):.0f}",
+            )
+        else:
+            if cfg.checkpoint_every and step % cfg.checkpoint_every and step % episode == 0:
+                checkpoint(step, updates_owed)  # the last steps too, when they end the run
     bar.close()
     collector.shutdown()
     eval_env.close()
-    for logger in loggers:
-        _finish(logger)
+    logger.finish()
+    if losses:
+        train_metrics = losses.pop_means(step, ckpt_path)
     return {
         "env_steps": step,
         "updates": counters["updates"],
         "eval/success_rate": last_success,
+        "stopped_by": stopped_by,
+        "exit_code": stop.exit_code if stopped_by else 0,
         **train_metrics,
         "loss": loss,
     }
 
 
-def _resume_path(cfg: DictConfig, ckpt_path: Path) -> Path | None:
-    """Which checkpoint to resume from; refuses to overwrite an existing run silently."""
+def _resume_state(
+    cfg: DictConfig, run_dir: Path, ckpt_path: Path, task_names: list[str]
+) -> dict[str, Any] | None:
+    """The checkpoint to continue from (checked), or ``None`` for a new run; writes nothing.
+
+    A new run needs a run dir that does not exist or is empty: an existing run is never
+    touched without ``resume``.
+    """
     resume = cfg.resume
-    if resume is True or resume == "true":
-        if not ckpt_path.is_file():
-            raise ConfigError(f"resume=true but there is no checkpoint at {ckpt_path}")
-        return ckpt_path
-    if resume in (False, None, "false"):
-        if ckpt_path.is_file():
+    if resume is False:
+        if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
             raise ConfigError(
-                f"{ckpt_path} exists: pass resume=true to continue that run, or choose another "
-                "run_name / run_dir (nothing was overwritten)"
+                f"run dir {run_dir} already exists: pass resume=true to continue that run, or "
+                "choose another run_name / run_dir (nothing was changed)"
             )
         return None
-    path = Path(str(resume))
-    if not path.is_file():
-        raise ConfigError(f"resume={resume!r}: no checkpoint file there")
-    return path
-
-
-def _check_finite(out, step: int, ckpt_path: Path) -> dict[str, float]:
-    metrics = {}
-    for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
-        if key in out:
-            metrics[f"train/{key}"] = out[key].float().mean().item()
-    bad = {k: v for k, v in metrics.items() if k.startswith("train/loss") and not math.isfinite(v)}
-    if bad:
-        raise NonFiniteLossError(
-            f"non-finite loss at env step {step}: {bad}. Stopping; the last good checkpoint "
-            f"({ckpt_path}) was left untouched."
+    path = ckpt_path if resume is True else Path(resume)
+    if resume is True and not path.is_file():
+        raise ConfigError(f"resume=true but there is no checkpoint at {path}")
+    state = load_checkpoint(path)
+    run = state["run"]
+    if run.get("arch") != cfg.model.arch or run.get("model") != _plain(cfg.model):
+        raise CheckpointError(
+            f"{path} was written by another architecture: model {run.get('model')}, while this "
+            f"config has {_plain(cfg.model)}"
         )
-    return metrics
+    if list(run.get("task_names", [])) != task_names:
+        raise CheckpointError(
+            f"{path} was written for the tasks {run.get('task_names')}, not {task_names}"
+        )
+    done = int(state["counters"]["env_steps"])
+    if done >= cfg.total_steps:
+        raise ConfigError(
+            f"the run in {run_dir} already reached total_steps={cfg.total_steps} (it is at "
+            f"{done}): raise total_steps to continue it"
+        )
+    return state
 
 
-def _finish(logger) -> None:
-    experiment = getattr(logger, "experiment", None)
-    if hasattr(experiment, "finish"):
-        experiment.finish()
+class _LossAccumulator:
+    """Sums the update outputs on their device; read (one host sync) at log time."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.count = 0
+
+    def __bool__(self) -> bool:
+        return self.count > 0
+
+    def add(self, out) -> None:
+        for key in LOSS_KEYS:
+            if key in out:
+                value = out[key].detach().float().mean()
+                self.sums[key] = self.sums[key] + value if key in self.sums else value
+        self.count += 1
+
+    def check_finite(self, step: int, ckpt_path: Path) -> None:
+        if self.sums:
+            total = torch.stack([self.sums[k] for k in self.sums if k.startswith("loss")]).sum()
+            if not math.isfinite(total.item()):
+                self.pop_means(step, ckpt_path)  # raises with the offending terms
+
+    def pop_means(self, step: int, ckpt_path: Path) -> dict[str, float]:
+        means = {f"train/{k}": (v / self.count).item() for k, v in self.sums.items()}
+        self.sums, self.count = {}, 0
+        bad = {k: v for k, v in means.items() if "loss" in k and not math.isfinite(v)}
+        if bad:
+            raise NonFiniteLossError(
+                f"non-finite loss by env step {step}: {bad}. Stopping; the last good checkpoint "
+                f"({ckpt_path}) was left untouched."
+            )
+        return means
+
+
+def _plain(node: Any) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+
+
+def _json(data: dict[str, Any]) -> str:
+    import json
+
+    return json.dumps(data, indent=2)
 
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="config")
 def main(cfg: DictConfig) -> None:
-    metrics = train(cfg)
+    try:
+        metrics = train(cfg)
+    except (ConfigError, CheckpointError) as err:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    if metrics["stopped_by"]:
+        print(
+            f"stopped by {metrics['stopped_by']} at env step {metrics['env_steps']}: checkpoint "
+            f"written to {Path(cfg.run_dir) / CHECKPOINT}; continue with resume=true",
+            file=sys.stderr,
+        )
+        sys.exit(metrics["exit_code"])
     print(
         f"done: {metrics['env_steps']} env steps per task, {metrics['updates']} updates, "
         f"last eval success {metrics['eval/success_rate']:.3f}"
