@@ -1,12 +1,15 @@
-"""Turn logged training runs into a success-curve PNG and markdown/JSON result tables.
+"""Turn logged training runs into figures and markdown/JSON result tables.
 
-Finds every run directory (a folder with ``run_meta.json``) under the given roots, reads its CSV
-logs (or its offline wandb run log), groups the runs by (benchmark, protocol, method) with seeds
-as replicates, and writes ``success_curve.png``, ``report.md`` and ``report.json`` into ``--out``.
+Finds every run directory (a folder with ``run_meta.json``) at any depth under the given roots, so
+a sweep folder with nested run directories gives one report; reads each run's CSV logs; groups the
+runs by (benchmark, protocol, method) with seeds as replicates; and writes into ``--out``
+``success_curve.png``, rliable's figures per (benchmark, protocol) (``aggregate_*.png``,
+``improvement_*.png``, ``profile_*.png``), ``report.md`` and ``report.json``
+(see :mod:`ptsl_torchrl.analysis`). The bootstrap is seeded: the same runs give the same report.
 
 Usage::
 
-    python recipes/report.py runs/cpu_smoke --out docs/results/cpu_smoke
+    python recipes/report.py runs/ --out docs/results/my_report --steps 0,100000,final
     python recipes/report.py runs/a runs/b --out report --steps 0,30000,final
 
 Exit status: 0 on success, 2 on bad input (no runs, missing metrics, inconsistent task lists).
@@ -20,7 +23,16 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ptsl_torchrl.reporting import ReportError, default_machine, write_report
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no window
+
+from ptsl_torchrl.analysis import (
+    DEFAULT_RESAMPLES,
+    ReportError,
+    default_machine,
+    write_report,
+)
 
 _REPO = Path(__file__).resolve().parent.parent
 
@@ -69,8 +81,13 @@ def _parser() -> argparse.ArgumentParser:
         help="env steps per task to tabulate, comma-separated; 'final' is each group's last "
         "common step (default: final)",
     )
-    p.add_argument("--bootstrap-resamples", type=int, default=2000)
-    p.add_argument("--bootstrap-seed", type=int, default=0)
+    p.add_argument(
+        "--bootstrap-resamples",
+        type=int,
+        default=DEFAULT_RESAMPLES,
+        help=f"bootstrap resamples of every confidence interval (default: {DEFAULT_RESAMPLES})",
+    )
+    p.add_argument("--bootstrap-seed", type=int, default=0, help="bootstrap seed (default: 0)")
     return p
 
 

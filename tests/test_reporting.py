@@ -3,31 +3,34 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 import pytest
 
-from ptsl_torchrl.reporting import (
+matplotlib.use("Agg")
+
+from ptsl_torchrl.analysis import (
     PER_TASK_SUCCESS_PREFIX,
     PROTOCOL_LABELS,
     SUCCESS_METRIC,
     ReportError,
     Series,
-    bootstrap_iqm_ci,
+    aggregate_estimates,
     build_report,
     find_run_dirs,
     group_runs,
     interquartile_mean,
     load_run,
     load_runs,
+    performance_profiles,
+    probability_of_improvement,
     read_csv_scalars,
-    read_wandb_scalars,
     standard_error,
-    wandb_log_finished,
     write_report,
 )
 
@@ -97,9 +100,10 @@ A_FINAL = {
 @pytest.fixture
 def runs_root(tmp_path: Path) -> Path:
     root = tmp_path / "runs"
+    # care_ptsl's seeds sit in a sweep folder, a few levels down.
     for seed, final in A_FINAL.items():
         make_task_run(
-            root,
+            root / "sweep" / "2026-01-01" / str(seed),
             method="care_ptsl",
             seed=seed,
             table={0: [0.0] * 4, 30000: [0.0, 0.0, 1.0, 0.0], 60000: final},
@@ -147,9 +151,11 @@ def test_csv_reader_matches_torchrl_csvlogger(tmp_path: Path):
     np.testing.assert_array_equal(scalars[SUCCESS_METRIC].values, [0.0, 0.5, 0.75])
 
     run = load_run(run_dir)
-    assert run.source == "csv" and run.meta.seed == 3 and run.meta.commit == "unknown"
+    assert run.meta.seed == 3 and run.meta.commit == "unknown" and run.config is None
     assert list(run.task_success) == list(TASKS)
     assert run.task_success["push"].exactly_at(100) == 1.0
+    (run_dir / "config.yaml").write_text("seed: 3\n")
+    assert load_run(run_dir).config == run_dir / "config.yaml"
 
 
 def test_series_keeps_last_value_of_a_repeated_step_and_sorts():
@@ -167,86 +173,13 @@ def test_nearest_step_at_or_before():
     assert s.exactly_at(30000) == 0.3 and s.exactly_at(30001) is None
 
 
-def _wait_for_wandb_exit(log: Path, timeout: float = 60.0) -> None:
-    # wandb's service process writes the run log asynchronously: finish() can return before the
-    # history reaches the file.
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if wandb_log_finished(log):
-            return
-        time.sleep(0.1)
-    raise TimeoutError(f"{log} has no exit record after {timeout} s")
-
-
-def test_wandb_offline_run_is_read_and_csv_is_preferred(tmp_path: Path, monkeypatch):
-    from torchrl.record.loggers.wandb import WandbLogger
-
-    for var in ("WANDB_DIR", "WANDB_CONFIG_DIR", "WANDB_CACHE_DIR", "WANDB_DATA_DIR"):
-        monkeypatch.setenv(var, str(tmp_path / "wandb_home"))
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    monkeypatch.setenv("WANDB_CONSOLE", "off")
-    monkeypatch.delenv("WANDB_API_KEY", raising=False)
-
-    run_dir = tmp_path / "wb_run"
-    logger = WandbLogger(
-        exp_name="wb0", offline=True, save_dir=str(run_dir), project="p", log_env_packages=False
-    )
-    # A record larger than wandb's 32 KiB log blocks, so that the reader joins split records.
-    logger.log_hparams({"note": "x" * 70_000})
-    steps, means = [0, 150, 300], [0.0, 0.25, 0.5]
-    for step, mean in zip(steps, means, strict=True):
-        logger.log_scalar(SUCCESS_METRIC, mean, step=step)
-        # log_metrics puts metrics of several step groups into one wandb row.
-        logger.log_metrics(
-            {PER_TASK_SUCCESS_PREFIX + t: float(i < 4 * mean) for i, t in enumerate(TASKS)}
-            | {"train/loss_actor": -1.0},
-            step=step,
-        )
-    logger.experiment.finish()
-    _write_meta(
-        run_dir,
-        run_name="wb0",
-        method="care_ptsl",
-        benchmark="MT10",
-        protocol="paper",
-        seed=0,
-        task_names=list(TASKS),
-    )
-
-    (log,) = run_dir.glob("wandb/offline-run-*/run-*.wandb")
-    _wait_for_wandb_exit(log)
-    scalars = read_wandb_scalars(log)
-    assert not any(name.endswith("/step") or name.startswith("_") for name in scalars)
-    np.testing.assert_array_equal(scalars[SUCCESS_METRIC].steps, steps)
-    np.testing.assert_array_equal(scalars[SUCCESS_METRIC].values, means)
-    np.testing.assert_array_equal(scalars["train/loss_actor"].steps, steps)
-    np.testing.assert_array_equal(scalars[PER_TASK_SUCCESS_PREFIX + "push"].values, [0, 0, 1])
-
-    run = load_run(run_dir)
-    assert run.source == "wandb"
-    assert run.task_success["reach"].exactly_at(150) == 1.0
-
-    corrupt = tmp_path / "run-corrupt.wandb"
-    data = bytearray(log.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    corrupt.write_bytes(bytes(data))
-    with pytest.raises(ReportError, match="checksum mismatch"):
-        read_wandb_scalars(corrupt)
-
-    # The same run dir with CSV logs too: CSV wins.
-    csv = run_dir / "csv" / "wb0" / "scalars" / f"{SUCCESS_METRIC}.csv"
-    csv.parent.mkdir(parents=True)
-    csv.write_text("0,0.0\n10,1.0\n")
-    run = load_run(run_dir)
-    assert run.source == "csv" and run.success.last_step == 10
-
-
-def test_wandb_reader_rejects_a_non_wandb_file(tmp_path: Path):
-    bad = tmp_path / "run-x.wandb"
-    bad.write_bytes(b"not a wandb file")
-    with pytest.raises(ReportError, match="not a wandb run log"):
-        read_wandb_scalars(bad)
+def test_run_dirs_are_found_at_any_depth(runs_root: Path):
+    found = find_run_dirs([runs_root])
+    assert len(found) == 6
+    depths = sorted(len(d.relative_to(runs_root.resolve()).parts) for d in found)
+    assert depths == [1, 1, 2, 4, 4, 4]
+    # A run directory itself is a root too, and overlapping roots are de-duplicated.
+    assert find_run_dirs([found[0], runs_root]) == found
 
 
 # ------------------------------------------------------------------ statistics
@@ -260,30 +193,91 @@ def test_standard_error_uses_ddof_1():
     assert math.isnan(standard_error([0.3]))
 
 
-def test_iqm_hand_computed():
+def test_iqm_is_the_hand_computed_trimmed_mean():
     # 8 scores: drop the 2 lowest and the 2 highest, mean of (3, 4, 5, 6).
     assert interquartile_mean([8, 1, 7, 2, 6, 3, 5, 4]) == pytest.approx(4.5)
     # 6 scores: floor(6/4) = 1 dropped at each end.
     assert interquartile_mean([0.0, 0.0, 0.5, 1.0, 1.0, 1.0]) == pytest.approx(2.5 / 4)
     # Fewer than 4 scores: the plain mean.
     assert interquartile_mean([0.2, 0.4, 0.9]) == pytest.approx(0.5)
-    # A 2-d input is pooled.
-    assert interquartile_mean([[8, 1, 7, 2], [6, 3, 5, 4]]) == pytest.approx(4.5)
+    # A (runs, tasks) matrix is pooled: 3 runs x 4 tasks, 3 dropped at each end.
+    scores = np.array([[0.9, 0.1, 0.5, 0.3], [1.0, 0.0, 0.6, 0.2], [0.8, 0.7, 0.4, 0.35]])
+    middle = np.sort(scores.ravel())[3:9]
+    assert interquartile_mean(scores) == pytest.approx(middle.mean())
+    est = aggregate_estimates({"m": scores}, num_resamples=200)["m"]
+    assert est.iqm == pytest.approx(middle.mean())
+    assert est.mean == pytest.approx(scores.mean())
 
 
-def test_bootstrap_ci_contains_iqm_and_is_deterministic():
-    rng = np.random.default_rng(1)
-    scores = rng.uniform(size=(5, 4))  # [seeds, tasks]
-    iqm = interquartile_mean(scores)
-    lo, hi = bootstrap_iqm_ci(scores, num_resamples=2000, seed=7)
-    assert lo < iqm < hi
-    assert bootstrap_iqm_ci(scores, num_resamples=2000, seed=7) == (lo, hi)
-    assert bootstrap_iqm_ci(scores, num_resamples=2000, seed=8) != (lo, hi)
-    # Identical runs: resampling runs cannot move the IQM.
-    same = np.tile([[0.0, 0.5, 1.0, 1.0]], (3, 1))
-    assert bootstrap_iqm_ci(same, num_resamples=200) == pytest.approx((0.75, 0.75))
+def test_bootstrap_cis_contain_the_estimates_and_are_reproducible():
+    scores = np.random.default_rng(1).uniform(size=(5, 4))  # [seeds, tasks]
+    np.random.seed(123)
+    outside = np.random.get_state()[1].copy()
+    a = aggregate_estimates({"a": scores, "b": scores * 0.5}, num_resamples=500, seed=7)
+    # rliable draws from NumPy's global generator: it is seeded for the call, then restored.
+    np.testing.assert_array_equal(np.random.get_state()[1], outside)
+    for est in a.values():
+        assert est.iqm_ci[0] < est.iqm < est.iqm_ci[1]
+        assert est.mean_ci[0] < est.mean < est.mean_ci[1]
+    # The same seed gives the same intervals, whatever other matrices are in the call.
+    assert aggregate_estimates({"a": scores}, num_resamples=500, seed=7)["a"] == a["a"]
+    assert aggregate_estimates({"a": scores}, num_resamples=500, seed=8)["a"] != a["a"]
+    # Identical runs: resampling runs cannot move the aggregates.
+    same = aggregate_estimates({"s": np.tile([[0.0, 0.5, 1.0, 1.0]], (3, 1))}, num_resamples=100)
+    assert same["s"].iqm_ci == pytest.approx((0.75, 0.75))
+    assert same["s"].mean_ci == pytest.approx((0.625, 0.625))
     with pytest.raises(ReportError, match="confidence"):
-        bootstrap_iqm_ci(scores, confidence=95)
+        aggregate_estimates({"a": scores}, confidence=95)
+
+
+def test_probability_of_improvement():
+    rng = np.random.default_rng(0)
+    low = rng.uniform(0.0, 0.4, size=(3, 4))
+    high = rng.uniform(0.6, 1.0, size=(5, 4))
+    # Every run of `high` beats every run of `low` on every task.
+    p, ci = probability_of_improvement(high, low, num_resamples=100)
+    assert p == 1.0 and ci == (1.0, 1.0)
+    p, ci = probability_of_improvement(low, high, num_resamples=100)
+    assert p == 0.0 and ci == (0.0, 0.0)
+    # Identical scores on every task: 0.5.
+    assert probability_of_improvement(low, low, num_resamples=50)[0] == 0.5
+    # Hand-computed on one task: pairs (x, y) with x > y count 1, ties 1/2 -> 4.5 / 6.
+    x, y = [[0.2], [0.5], [0.9]], [[0.5], [0.1]]
+    p, (lo, hi) = probability_of_improvement(x, y, num_resamples=200, seed=3)
+    assert p == pytest.approx(4.5 / 6)
+    assert lo <= p <= hi
+    assert probability_of_improvement(x, y, num_resamples=200, seed=3) == (p, (lo, hi))
+    with pytest.raises(ReportError, match="tasks"):
+        probability_of_improvement(low, high[:, :2])
+
+
+def test_bootstrapped_improvement_statistic_is_rliables():
+    from rliable import metrics
+
+    from ptsl_torchrl.analysis.stats import _improvement_probability
+
+    rng = np.random.default_rng(5)
+    for n_x, n_y in [(3, 5), (4, 4), (1, 2)]:
+        # Few distinct values, so that ties and identical task columns occur.
+        x = rng.integers(0, 3, size=(n_x, 6)) / 2
+        y = rng.integers(0, 3, size=(n_y, 6)) / 2
+        if n_x == n_y:
+            y[:, 1] = x[:, 1]  # an identical task column: 0.5 in rliable
+        assert _improvement_probability(x, y)[0] == pytest.approx(
+            metrics.probability_of_improvement(x, y)
+        )
+    same = rng.uniform(size=(4, 3))
+    assert _improvement_probability(same, same)[0] == metrics.probability_of_improvement(same, same)
+
+
+def test_performance_profile_is_the_fraction_of_scores_above_tau():
+    scores = np.array([[0.0, 0.5, 1.0, 1.0], [0.0, 0.0, 0.5, 1.0]])
+    ((profile, ci),) = performance_profiles(
+        {"m": scores}, [-0.1, 0.0, 0.5, 0.9], num_resamples=100
+    ).values()
+    np.testing.assert_allclose(profile, [1.0, 5 / 8, 3 / 8, 3 / 8])
+    assert ci.shape == (2, 4)
+    assert (ci[0] <= profile + 1e-12).all() and (profile <= ci[1] + 1e-12).all()
 
 
 # ------------------------------------------------------------------ grouping
@@ -299,7 +293,8 @@ def test_grouping_means_and_standard_errors(runs_root: Path):
     ]
     assert [r.meta.seed for r in groups[("MT10", "paper", "care_ptsl")]] == [0, 1, 2]
 
-    reports = {r.key: r for r in build_report(runs, steps=[0, 30000, 60000, 90000, None])}
+    report = build_report(runs, steps=[0, 30000, 60000, 90000, None], num_resamples=200)
+    reports = {r.key: r for r in report.groups}
     care = reports[("MT10", "paper", "care_ptsl")]
     per_seed = [np.mean(v) for v in A_FINAL.values()]  # 0.5, 0.5, 0.75
     assert care.final.steps_used == (60000, 60000, 60000)
@@ -308,13 +303,16 @@ def test_grouping_means_and_standard_errors(runs_root: Path):
     # Per-task success at the final step: rows are seeds of A_FINAL.
     assert care.final.per_task["push"] == (1.0, 0.0, 1.0)
     # IQM over the 12 (seed, task) scores: five 0s and seven 1s -> middle 6 are 0, 0, 1, 1, 1, 1.
-    assert care.final.iqm_over == "seed x task"
+    assert care.final.scores_over == "seed x task"
+    assert care.final.scores().shape == (3, 4)
     assert care.final.iqm == pytest.approx(4 / 6)
     lo, hi = care.final.iqm_ci
     assert lo <= care.final.iqm <= hi
+    lo, hi = care.final.mean_ci
+    assert lo <= care.final.mean <= hi
 
     at0, at30k, at60k, at90k, final = care.at_steps
-    assert at0.mean == 0.0 and at0.sem == 0.0
+    assert at0.mean == 0.0 and at0.sem == 0.0 and at0.iqm_ci == (0.0, 0.0)
     assert at30k.mean == pytest.approx(0.25)
     assert at60k.mean == care.final.mean and at60k.steps_used == care.final.steps_used
     # Nobody logged 90000: nearest step <= 90000 is 60000, flagged as stopped earlier.
@@ -327,8 +325,9 @@ def test_grouping_means_and_standard_errors(runs_root: Path):
     np.testing.assert_allclose(care.curve.sem[-1], care.final.sem)
 
 
-def test_nearest_logged_step_per_seed_and_seed_only_iqm(runs_root: Path):
-    reports = {r.key: r for r in build_report(load_runs([runs_root]), steps=[60000, None])}
+def test_nearest_logged_step_per_seed_and_seed_only_scores(runs_root: Path):
+    report = build_report(load_runs([runs_root]), steps=[60000, None], num_resamples=200)
+    reports = {r.key: r for r in report.groups}
     mtsac = reports[("MT10", "paper", "mtsac")]
     at60k, final = mtsac.at_steps
     # Seed 0 logged 60000, seed 1 stopped at 59990: the nearest logged step <= 60000 of each.
@@ -338,14 +337,36 @@ def test_nearest_logged_step_per_seed_and_seed_only_iqm(runs_root: Path):
     # "final" is the last step both seeds logged: 30000 (60000 vs 59990 do not match).
     assert final.steps_used == (30000, 30000)
     assert final.mean == pytest.approx(0.25)
-    # No per-task logs: the IQM is over the per-seed means (2 values: their mean).
-    assert final.per_task is None and final.iqm_over == "seed"
+    # No per-task logs: the scores are the per-seed means (2 values: the IQM is their mean).
+    assert final.per_task is None and final.scores_over == "seed"
     assert final.iqm == pytest.approx(0.25)
     # The curve only has the steps both seeds logged.
     np.testing.assert_array_equal(mtsac.curve.steps, [0, 30000])
 
     mwplus = reports[("MT10", "mwplus", "care_ptsl")]
     assert mwplus.final.sem is None and mwplus.final.mean == 0.25
+    assert mwplus.final.iqm_ci == (0.25, 0.25)  # one seed: nothing to resample
+
+
+def test_methods_are_compared_within_a_panel_only(runs_root: Path):
+    report = build_report(load_runs([runs_root]), num_resamples=200)
+    paper, mwplus = report.comparisons
+    assert (paper.benchmark, paper.protocol, paper.methods) == (
+        "MT10",
+        "paper",
+        ("care_ptsl", "mtsac"),
+    )
+    assert (mwplus.protocol, mwplus.methods, mwplus.improvements) == ("mwplus", ("care_ptsl",), ())
+    # mtsac logged no per-task success, so both methods are scored by their per-seed means:
+    # care_ptsl (0.5, 0.5, 0.75) beats mtsac (0.2, 0.3) in every pair.
+    assert paper.scores_over == "seed"
+    (imp,) = paper.improvements
+    assert (imp.x, imp.y, imp.probability, imp.ci) == ("care_ptsl", "mtsac", 1.0, (1.0, 1.0))
+    assert paper.steps_used == {"care_ptsl": (60000,) * 3, "mtsac": (30000, 30000)}
+    profile, _ = paper.profiles["mtsac"]
+    np.testing.assert_allclose(
+        profile[np.isclose(paper.profile_taus, 0.25)], [0.5]
+    )  # 0.3 > 0.25 > 0.2
 
 
 # ------------------------------------------------------------------ outputs
@@ -360,10 +381,26 @@ def test_write_report_outputs(runs_root: Path, tmp_path: Path):
         command="python recipes/report.py runs --out out",
         report_commit="deadbeef",
         machine="unit-test machine",
-        num_resamples=500,
+        num_resamples=200,
     )
-    png = paths["png"].read_bytes()
-    assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000
+    # The curves, and rliable's figures per panel (no probability of improvement for the
+    # one-method mwplus panel).
+    assert sorted(p.name for p in out.glob("*.png")) == [
+        "aggregate_MT10_mwplus.png",
+        "aggregate_MT10_paper.png",
+        "improvement_MT10_paper.png",
+        "profile_MT10_mwplus.png",
+        "profile_MT10_paper.png",
+        "success_curve.png",
+    ]
+    assert set(paths) == {"png", "markdown", "json"} | {
+        f"{kind}:MT10_{protocol}"
+        for kind in ("aggregate", "improvement", "profile")
+        for protocol in ("paper", "mwplus")
+    } - {"improvement:MT10_mwplus"}
+    for path in out.glob("*.png"):
+        png = path.read_bytes()
+        assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000, path.name
 
     md = paths["markdown"].read_text()
     for label in PROTOCOL_LABELS.values():
@@ -376,8 +413,15 @@ def test_write_report_outputs(runs_root: Path, tmp_path: Path):
     assert care_rows and all("protocol (" in ln for ln in care_rows)
     # Per-task table: the mean ± s.e. over seeds of "push" is (1, 0, 1) -> 0.667 ± 0.333.
     assert "| push | 0.667 ± 0.333 |" in md
-    # The mwplus run stops at 30000, before the asked 60000.
-    assert "| 60000 | 30000 (seed 0 stopped earlier) | 0.250 (1 seed, no s.e.) |" in md
+    # The mwplus run stops at 30000, before the asked 60000; one seed, so the intervals are
+    # the point.
+    assert (
+        "| 60000 | 30000 (seed 0 stopped earlier) | 0.250 (1 seed, no s.e.) "
+        "| 0.250 [0.250, 0.250] | 0.250 [0.250, 0.250] | seed |"
+    ) in md
+    assert "| care_ptsl | mtsac | 1.000 [1.000, 1.000] |" in md
+    assert "![IQM and mean, MT10, paper protocol" in md and "(improvement_MT10_paper.png)" in md
+    assert "200 resamples, seed 0" in md
 
     data = json.loads(paths["json"].read_text())
     groups = {(g["protocol"], g["method"]): g for g in data["groups"]}
@@ -386,6 +430,26 @@ def test_write_report_outputs(runs_root: Path, tmp_path: Path):
     assert care["final"]["per_task"]["push"]["mean"] == pytest.approx(2 / 3)
     assert care["curve"]["steps"] == [0, 30000, 60000]
     assert groups[("mwplus", "care_ptsl")]["curve"]["sem"] == [None, None]
+    assert care["final"]["iqm"] == pytest.approx(4 / 6)
+    assert care["final"]["scores_over"] == "seed x task"
+    assert data["bootstrap"]["library"] == "rliable 1.2.0"
+    paper = data["comparisons"][0]
+    assert paper["probability_of_improvement"] == [
+        {"x": "care_ptsl", "y": "mtsac", "probability": 1.0, "ci": [1.0, 1.0]}
+    ]
+    assert len(paper["performance_profile"]["methods"]["mtsac"]["fraction_above"]) == 21
+
+    # The same runs and bootstrap seed give the same numbers.
+    again = write_report(
+        [runs_root],
+        tmp_path / "again",
+        steps=[0, 30000, 60000, None],
+        command="python recipes/report.py runs --out out",
+        report_commit="deadbeef",
+        machine="unit-test machine",
+        num_resamples=200,
+    )
+    assert again["json"].read_text() == paths["json"].read_text()
 
 
 @pytest.mark.parametrize(
@@ -397,6 +461,7 @@ def test_write_report_outputs(runs_root: Path, tmp_path: Path):
         ("partial_tasks", "per-task success is missing"),
         ("bad_protocol", "allowed: \\['mwplus', 'paper'\\]"),
         ("duplicate_seed", "appear more than once"),
+        ("no_csv", "no CSV logs found"),
         ("run_name_mismatch", "csv/ holds \\['m__MT10__paper__s0'\\], but run_name is 'other'"),
     ],
 )
@@ -417,6 +482,9 @@ def test_bad_input_raises(tmp_path: Path, case: str, message: str):
     elif case == "duplicate_seed":
         make_run(root / "x", method="m", seed=0, success=ok)
         make_run(root / "y", method="m", seed=0, success=ok)
+    elif case == "no_csv":
+        run = make_run(root, method="m", seed=0, success=ok)
+        shutil.rmtree(run / "csv")
     elif case == "run_name_mismatch":
         run = make_run(root, method="m", seed=0, success=ok)
         meta = json.loads((run / "run_meta.json").read_text())
@@ -436,7 +504,7 @@ def test_cli_writes_report_in_process(runs_root: Path, tmp_path: Path, capsys):
     cli = _load_cli()
     out = tmp_path / "out"
     argv = [str(runs_root), "--out", str(out), "--steps", "0,30_000,final"]
-    assert cli.main([*argv, "--bootstrap-resamples", "200"]) == 0
+    assert cli.main([*argv, "--bootstrap-resamples", "100"]) == 0
     assert (out / "success_curve.png").stat().st_size > 0
     md = (out / "report.md").read_text()
     assert "--steps 0,30_000,final" in md and "| final (last common) |" in md

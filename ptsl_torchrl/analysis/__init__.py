@@ -1,0 +1,105 @@
+"""Result analysis of logged training runs: success curves, tables and rliable statistics.
+
+Not part of the training library: nothing in ``ptsl_torchrl``'s modules, objectives or envs
+imports it. ``recipes/report.py`` is its command line.
+
+* :mod:`.runs` finds run directories at any depth and reads their ``run_meta.json`` and the CSV
+  logs of TorchRL's ``CSVLogger``;
+* :mod:`.stats` computes IQM, mean, probability of improvement and performance profiles with
+  stratified-bootstrap confidence intervals through rliable (Agarwal et al., NeurIPS 2021);
+* :mod:`.summary` turns runs into curves, step summaries and per-panel method comparisons;
+* :mod:`.report` writes the figures, ``report.md`` and ``report.json``.
+
+The report follows the reporting of the PTSL paper (Sec. IV-C: training curves with
+standard-error bands, Tables I-III of mean ± standard error over seeds) and adds rliable's
+aggregates. Every number is labelled with the evaluation protocol it comes from, because
+Meta-World protocols give numbers that are not comparable.
+"""
+
+from __future__ import annotations
+
+from .report import (
+    default_machine,
+    render_markdown,
+    report_to_json,
+    write_comparison_plots,
+    write_report,
+    write_success_plot,
+)
+from .runs import (
+    CONFIG_FILE,
+    PER_TASK_SUCCESS_PREFIX,
+    PROTOCOL_LABELS,
+    RUN_META_FILE,
+    SUCCESS_METRIC,
+    GroupKey,
+    ReportError,
+    Run,
+    RunMeta,
+    Series,
+    find_run_dirs,
+    group_runs,
+    load_run,
+    load_runs,
+    read_csv_scalars,
+    read_run_meta,
+)
+from .stats import (
+    DEFAULT_RESAMPLES,
+    AggregateEstimate,
+    aggregate_estimates,
+    interquartile_mean,
+    performance_profiles,
+    probability_of_improvement,
+    standard_error,
+)
+from .summary import (
+    PROFILE_TAUS,
+    Curve,
+    GroupReport,
+    Improvement,
+    PanelComparison,
+    Report,
+    StepSummary,
+    build_report,
+)
+
+__all__ = [
+    "CONFIG_FILE",
+    "DEFAULT_RESAMPLES",
+    "PER_TASK_SUCCESS_PREFIX",
+    "PROFILE_TAUS",
+    "PROTOCOL_LABELS",
+    "RUN_META_FILE",
+    "SUCCESS_METRIC",
+    "AggregateEstimate",
+    "Curve",
+    "GroupKey",
+    "GroupReport",
+    "Improvement",
+    "PanelComparison",
+    "Report",
+    "ReportError",
+    "Run",
+    "RunMeta",
+    "Series",
+    "StepSummary",
+    "aggregate_estimates",
+    "build_report",
+    "default_machine",
+    "find_run_dirs",
+    "group_runs",
+    "interquartile_mean",
+    "load_run",
+    "load_runs",
+    "performance_profiles",
+    "probability_of_improvement",
+    "read_csv_scalars",
+    "read_run_meta",
+    "render_markdown",
+    "report_to_json",
+    "standard_error",
+    "write_comparison_plots",
+    "write_report",
+    "write_success_plot",
+]
