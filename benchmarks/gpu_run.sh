@@ -20,7 +20,9 @@
 #   python3 -m pip download --only-binary=:all: --python-version 3.12 \
 #     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 -d .whl \
 #     torchrl==0.15.0 "tensordict>=0.15,<0.16" metaworld==3.1.1 "mujoco>=3.3,<3.4" \
-#     gymnasium==1.4.0 "wandb>=0.31,<0.32" hydra-core==1.3.2 tqdm matplotlib
+#     gymnasium==1.4.0 "wandb>=0.31,<0.32" hydra-core==1.3.2 tqdm matplotlib \
+#     "arch>=5.3.1,<8" "pandas>=2.2,<3" seaborn absl-py scipy
+#   python3 -m pip wheel --no-deps -w .whl rliable==1.2.0   # rliable has no wheel on PyPI
 #   (then delete the torch/nvidia/triton wheels pip pulled in as dependencies)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -41,7 +43,7 @@ if [ -n "${WHEELS:-}" ]; then
   "$PY" -m pip install -q --no-index --no-deps --no-compile --target /tmp/ptsl_site "$WHEELS"/*.whl \
     || { log "wheel install failed"; exit 1; }
   export PYTHONPATH="/tmp/ptsl_site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
-elif ! "$PY" -c "import torchrl, metaworld, hydra" 2>/dev/null; then
+elif ! "$PY" -c "import torchrl, metaworld, hydra, rliable" 2>/dev/null; then
   "$PY" -m pip install -q -e . || { log "install failed"; exit 1; }
 fi
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" WANDB_MODE=offline WANDB_SILENT=true MPLBACKEND=Agg
