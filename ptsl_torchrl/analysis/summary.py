@@ -208,10 +208,14 @@ class Report:
 
     def panels(self) -> dict[tuple[str, str], list[GroupReport]]:
         """Groups by (benchmark, protocol), in report order."""
-        panels: dict[tuple[str, str], list[GroupReport]] = {}
-        for rep in self.groups:
-            panels.setdefault((rep.key.benchmark, rep.key.protocol), []).append(rep)
-        return panels
+        return _panels(self.groups)
+
+
+def _panels(groups: Sequence[GroupReport]) -> dict[tuple[str, str], list[GroupReport]]:
+    panels: dict[tuple[str, str], list[GroupReport]] = {}
+    for rep in groups:
+        panels.setdefault((rep.key.benchmark, rep.key.protocol), []).append(rep)
+    return panels
 
 
 def _curve(runs: Sequence[Run]) -> Curve:
@@ -370,12 +374,9 @@ def build_report(
                 warnings=tuple(warnings),
             )
         )
-    panels: dict[tuple[str, str], list[GroupReport]] = {}
-    for rep in groups:
-        panels.setdefault((rep.key.benchmark, rep.key.protocol), []).append(rep)
     return Report(
         groups=tuple(groups),
-        comparisons=tuple(_compare(reps, **kw) for reps in panels.values()),
+        comparisons=tuple(_compare(reps, **kw) for reps in _panels(groups).values()),
         num_resamples=num_resamples,
         bootstrap_seed=bootstrap_seed,
         confidence=confidence,
