@@ -26,6 +26,8 @@ def tiny(run_dir, *extra: str) -> list[str]:
         "algo.init_random_steps=10",
         "algo.batch_size=20",
         "logger.log_every=10",
+        "eval_episodes=2",
+        "threads=1",
         *extra,
     ]
 
