@@ -25,6 +25,7 @@ from typing import Any
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl import timeit
 from tqdm import tqdm
 
 from ptsl_torchrl.builders import make_agent, make_envs
@@ -210,8 +211,12 @@ def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, A
     with GracefulStop(
         f"finishing the current episode (at most {episode} env steps), then checkpointing"
     ) as stop:
+        timeit.erase()
+        timeit.mark_start("time/collect")
         for batch in collector:
-            replay_buffer.extend(batch)
+            timeit.mark_end("time/collect")
+            with timeit("time/extend"):
+                replay_buffer.extend(batch)
             step += steps_per_batch
 
             # one update per vector-env step (utd_ratio), once the random phase is over
@@ -222,7 +227,10 @@ def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, A
                 n_updates = math.floor(updates_owed)
                 updates_owed -= n_updates
                 for _ in range(n_updates):
-                    losses.add(update(replay_buffer.sample()))
+                    with timeit("time/sample"):
+                        sample = replay_buffer.sample()
+                    with timeit("time/update"):
+                        losses.add(update(sample))
                 counters["updates"] += n_updates
 
             if step % cfg.logger.log_every < steps_per_batch and losses:
@@ -234,17 +242,21 @@ def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, A
                         "train/updates": counters["updates"],
                         "train/frames": step * num_tasks,
                         "time/sps": (step - start_step) / (time.perf_counter() - start),
+                        **timeit.todict(percall=True),  # seconds per call of each phase
                     },
                     step,
                 )
+                timeit.erase()
             out_of_time = budget is not None and time.perf_counter() - start > budget
             if cfg.eval_every and (step % cfg.eval_every == 0 or out_of_time):
-                last_success = run_eval(step)
+                with timeit("time/eval"):
+                    last_success = run_eval(step)
             at_boundary = step % episode == 0
             if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
                 stop.signal and at_boundary
             ):
-                checkpoint(step, updates_owed)
+                with timeit("time/checkpoint"):
+                    checkpoint(step, updates_owed)
                 if halt_after_step is not None and step >= halt_after_step:
                     break
             if stop.signal and at_boundary:
@@ -258,6 +270,7 @@ def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, A
                 success=f"{last_success:.2f}",
                 sps=f"{(step - start_step) / (time.perf_counter() - start):.0f}",
             )
+            timeit.mark_start("time/collect")
         else:
             if cfg.checkpoint_every and step % cfg.checkpoint_every and step % episode == 0:
                 checkpoint(step, updates_owed)  # the last steps too, when they end the run
