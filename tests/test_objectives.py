@@ -162,7 +162,9 @@ def test_max_alpha_clamps_every_task() -> None:
         ({"target_entropy": [-1.0, -2.0]}, "one entry per task"),
         ({"target_entropy": "automatic"}, "target_entropy"),
         ({"alpha_loss_form": "log"}, "'alpha', 'log_alpha'"),
-        ({"reduction": "none"}, "'mean', 'sum'"),
+        ({"reduction": "median"}, "'mean', 'sum', 'none'"),
+        ({"scalar_output_mode": "drop"}, "scalar_output_mode"),
+        ({"value_network": nn.Identity()}, "SAC v2"),
         ({"alpha_init": 0.0}, "alpha_init"),
     ],
 )
@@ -332,14 +334,19 @@ def test_each_loss_term_moves_only_its_parameters() -> None:
         assert all(p.grad is None for p in targets)
 
 
-def test_input_tensordict_is_unchanged() -> None:
-    loss = _make_loss()
+@pytest.mark.parametrize("write_td_error", [True, False])
+def test_input_tensordict_gets_only_the_td_error(write_td_error: bool) -> None:
+    loss = _make_loss(write_td_error=write_td_error)
     batch = _batch(BALANCED)
     before = batch.clone()
     loss(batch)
-    assert set(batch.keys(True, True)) == set(before.keys(True, True))
+    added = {"td_error"} if write_td_error else set()
+    assert set(batch.keys(True, True)) == set(before.keys(True, True)) | added
     for key, value in before.items(True, True):
         assert torch.equal(batch[key], value), key
+    if write_td_error:
+        assert batch["td_error"].shape == (len(BALANCED),)
+        assert not batch["td_error"].requires_grad
 
 
 def test_set_keys_renames_the_task_key() -> None:
