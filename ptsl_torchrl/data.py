@@ -16,9 +16,11 @@ Samplers:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.data import (
@@ -32,6 +34,7 @@ from torchrl.envs import EnvBase
 __all__ = [
     "SAMPLERS",
     "STORAGES",
+    "MultiTaskReplayBuffer",
     "TaskBalancedSampler",
     "make_collector",
     "make_replay_buffer",
@@ -100,6 +103,57 @@ class TaskBalancedSampler(Sampler):
         pass
 
 
+class MultiTaskReplayBuffer(ReplayBuffer):
+    """A TorchRL :class:`~torchrl.data.ReplayBuffer` over a 2-D ``[time, task]`` storage.
+
+    The same buffer, with one check at the door: :meth:`extend` takes batches of batch size
+    ``[T, steps]`` (tasks first, as the collector yields them) and :meth:`add` one step of every
+    task (``[T]``). A batch flattened with ``reshape(-1)`` has lost which row is which task, so
+    it is refused with a one-line message instead of TorchRL's internal transpose error (or, for
+    a wrong task count, a silently mis-shaped storage). Build it with :func:`make_replay_buffer`.
+
+    Args:
+        num_tasks: T, the size of the storage's task dimension.
+        **kwargs: :class:`~torchrl.data.ReplayBuffer`'s keyword arguments.
+    """
+
+    def __init__(self, *, num_tasks: int, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.num_tasks = num_tasks
+
+    def _check_batch(self, data: Any, expected: tuple, method: str) -> None:
+        batch_size = getattr(data, "batch_size", None)
+        if not isinstance(data, TensorDictBase) or batch_size is None:
+            return
+        ndim, num_tasks = len(expected), self.num_tasks
+        if len(batch_size) == ndim and batch_size[0] == num_tasks:
+            return
+        raise ValueError(
+            f"{method}() of this [time, task] replay buffer takes a batch of batch size "
+            f"[{', '.join(expected)}] with T={num_tasks} (batch dim 0 = tasks, as the collector "
+            f"yields it), got {list(batch_size)}; do not flatten the collector's batch "
+            "(reshape(-1))."
+        )
+
+    def extend(self, data: Sequence, **kwargs: Any) -> torch.Tensor:
+        """Writes a ``[T, steps]`` batch (see :class:`~torchrl.data.ReplayBuffer`).
+
+        Raises:
+            ValueError: the batch is not ``[T, steps]`` (e.g. flattened to ``[T * steps]``).
+        """
+        self._check_batch(data, ("T", "steps"), "extend")
+        return super().extend(data, **kwargs)
+
+    def add(self, data: Any) -> int:
+        """Writes one step of every task, a ``[T]`` batch.
+
+        Raises:
+            ValueError: the batch is not ``[T]``.
+        """
+        self._check_batch(data, ("T",), "add")
+        return super().add(data)
+
+
 def make_replay_buffer(
     *,
     num_tasks: int,
@@ -110,8 +164,12 @@ def make_replay_buffer(
     scratch_dir: str | None = None,
     device: str | torch.device = "cpu",
     prefetch: int | None = None,
-) -> ReplayBuffer:
+) -> MultiTaskReplayBuffer:
     """A TorchRL replay buffer over all tasks, holding ``capacity`` transitions in total.
+
+    It stores ``[time, task]`` and takes the collector's ``[T, steps]`` batches as they come;
+    a flattened batch (``batch.reshape(-1)``) is refused with a clear error (see
+    :class:`MultiTaskReplayBuffer`).
 
     Keyword Args:
         num_tasks: T, the env's batch size; the storage is ``[capacity // T, T]``.
@@ -151,7 +209,9 @@ def make_replay_buffer(
     else:
         store = LazyMemmapStorage(capacity, ndim=2, device=device, scratch_dir=scratch_dir)
     smp = TaskBalancedSampler(num_tasks) if sampler == "task_balanced" else RandomSampler()
-    return ReplayBuffer(storage=store, sampler=smp, batch_size=batch_size, prefetch=prefetch)
+    return MultiTaskReplayBuffer(
+        num_tasks=num_tasks, storage=store, sampler=smp, batch_size=batch_size, prefetch=prefetch
+    )
 
 
 def make_collector(

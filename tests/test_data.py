@@ -101,6 +101,24 @@ def test_replay_buffer_bad_input(kwargs, match):
         make_replay_buffer(**{"num_tasks": 5, "capacity": 100, "batch_size": 10, **kwargs})
 
 
+@pytest.mark.parametrize("sampler", ["task_balanced", "uniform"])
+# TorchRL warns about add() of a batch that is not one element; here one step of every task is.
+@pytest.mark.filterwarnings("ignore:Using `add\\(\\)` with a TensorDict:UserWarning")
+def test_replay_buffer_refuses_a_flattened_batch(sampler):
+    rb = make_replay_buffer(num_tasks=4, capacity=100, batch_size=8, sampler=sampler)
+    with pytest.raises(ValueError, match=r"batch size \[T, steps\] with T=4 .* got \[20\]"):
+        rb.extend(_fake_batch(4, 5).reshape(-1))
+    with pytest.raises(ValueError, match=r"got \[3, 5\]"):
+        rb.extend(_fake_batch(3, 5))  # three tasks into a four-task buffer
+    assert len(rb) == 0
+    rb.extend(_fake_batch(4, 5))
+    rb.add(_fake_batch(4, 1)[:, 0])  # one step of every task
+    assert len(rb) == 24
+    with pytest.raises(ValueError, match=r"batch size \[T\] with T=4"):
+        rb.add(_fake_batch(4, 2).reshape(-1))
+    assert torch.equal(rb.storage[:][keys.TASK_ID], torch.arange(4).expand(6, 4))
+
+
 def test_sampler_rejects_flat_storage():
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
