@@ -49,6 +49,7 @@ from tensordict.nn import InteractionType, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import Bounded, TensorSpec
+from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 
 from ptsl_torchrl.keys import ACTION, LOC, OBSERVATION, SCALE, STATE_ACTION_VALUE, TASK_ID
@@ -67,6 +68,7 @@ __all__ = [
     "TanhLogStdNormalParams",
     "init_weights_",
     "make_actor_critic",
+    "make_actor_critic_from_env",
     "make_care_networks",
     "make_care_ptsl_networks",
     "make_mtmhsac_networks",
@@ -813,3 +815,70 @@ def make_qvalue_nets(qvalue: ValueOperator, num_qvalue_nets: int = 2) -> list[Va
     if num_qvalue_nets < 1:
         raise ValueError(f"num_qvalue_nets must be a positive integer, got {num_qvalue_nets!r}")
     return [qvalue] + [init_weights_(copy.deepcopy(qvalue)) for _ in range(num_qvalue_nets - 1)]
+
+
+# ============================================================================================
+# From an env
+# ============================================================================================
+
+# What make_actor_critic_from_env reads from the env instead of taking it.
+_FROM_ENV_ARGUMENTS = ("num_tasks", "observation_dim", "action_spec", "task_names")
+
+
+def make_actor_critic_from_env(
+    env: EnvBase, *, arch: str, **model_kwargs: object
+) -> tuple[ProbabilisticActor, ValueOperator]:
+    """:func:`make_actor_critic` with what the env knows read from the env.
+
+    Reads, from a batched multi-task env such as :func:`ptsl_torchrl.envs.make_metaworld_env`'s:
+
+    * ``task_names``: ``env.base_env.task_names`` (``None`` if the env has none);
+    * ``num_tasks``: their number, else the env's batch size (``env.batch_size.numel()``);
+    * ``observation_dim``: the last dimension of ``env.observation_spec[observation_key]``;
+    * ``action_spec``: the *unbatched* action spec (``env.full_action_spec_unbatched``, as
+      :func:`ptsl_torchrl.envs.action_spec_unbatched`).
+
+    Args:
+        env: the env the actor will act in.
+
+    Keyword Args:
+        arch: one of :data:`ARCHS`.
+        **model_kwargs: every other keyword of :func:`make_actor_critic` (``observation_key``,
+            ``task_id_key``, ``action_key``, the architecture's own keywords).
+
+    Returns:
+        ``(actor, qvalue)``, as :func:`make_actor_critic`.
+
+    Raises:
+        ValueError: ``num_tasks``, ``observation_dim``, ``action_spec`` or ``task_names`` is
+            given as well (use :func:`make_actor_critic` to give them by hand).
+
+    Examples:
+        >>> from ptsl_torchrl.envs import make_metaworld_env
+        >>> env = make_metaworld_env("MT10")  # doctest: +SKIP
+        >>> actor, qvalue = make_actor_critic_from_env(env, arch="ptsl")  # doctest: +SKIP
+    """
+    from ptsl_torchrl.envs import action_spec_unbatched  # the envs import gymnasium
+
+    given = [name for name in _FROM_ENV_ARGUMENTS if name in model_kwargs]
+    if given:
+        raise ValueError(
+            f"make_actor_critic_from_env reads {', '.join(given)} from the env; do not pass "
+            "them (call make_actor_critic to give every value by hand)"
+        )
+    observation_key = model_kwargs.get("observation_key", OBSERVATION)
+    action_key = model_kwargs.get("action_key", ACTION)
+    task_names = getattr(getattr(env, "base_env", env), "task_names", None)
+    num_tasks = len(task_names) if task_names is not None else env.batch_size.numel()
+    return make_actor_critic(
+        arch=arch,
+        num_tasks=num_tasks,
+        observation_dim=env.observation_spec[observation_key].shape[-1],
+        action_spec=(
+            action_spec_unbatched(env)
+            if action_key == ACTION
+            else env.full_action_spec_unbatched[action_key]
+        ),
+        task_names=None if task_names is None else list(task_names),
+        **model_kwargs,
+    )
