@@ -428,3 +428,76 @@ def test_td_error_updates_a_prioritized_buffer(storage_ndim: int, segment_trees)
     for k, i in enumerate(index.tolist()):
         candidates = td_error[index == i] + rb.sampler._eps
         assert torch.isclose(torch.as_tensor(tree[i]), candidates, rtol=1e-5, atol=1e-7).any(), k
+
+
+def _multi_task_loss(**kwargs) -> MultiTaskSACLoss:
+    actor, qvalue = _networks()
+    torch.manual_seed(1)
+    loss = MultiTaskSACLoss(actor, qvalue, num_tasks=NUM_TASKS, **kwargs)
+    SoftUpdate(loss, tau=0.1)
+    return loss
+
+
+@pytest.mark.parametrize("mode", ["exclude", "non_tensor"])
+def test_multi_task_reduction_none_gives_per_sample_losses(mode: str) -> None:
+    task_id = torch.tensor([0, 0, 2, 2, 2, 0])
+    batch = _multi_task_batch(task_id)
+    per_sample = _multi_task_loss(reduction="none", scalar_output_mode=mode)
+    mean = _multi_task_loss()
+    torch.manual_seed(3)
+    out = per_sample(batch.clone())
+    torch.manual_seed(3)
+    reduced = mean(batch.clone())
+    assert out.batch_size == (BATCH,)
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+        assert out[key].shape == (BATCH,)
+        weights = batch["priority_weight"]
+        torch.testing.assert_close((out[key]).sum() / weights.sum(), reduced[key], msg=key)
+    if mode == "exclude":
+        assert set(out.keys()) == {"loss_actor", "loss_qvalue", "loss_alpha"}
+    else:
+        torch.testing.assert_close(out[ALPHA_PER_TASK], reduced[ALPHA_PER_TASK])
+        assert out[ENTROPY_PER_TASK][1].isnan()
+
+
+def test_multi_task_prioritized_weights_off_ignores_them() -> None:
+    batch = _multi_task_batch(torch.tensor([0, 1, 2, 0, 1, 2]))
+    outs = []
+    for data, mode in ((batch, False), (batch.exclude("priority_weight"), "auto")):
+        torch.manual_seed(3)
+        outs.append(_multi_task_loss(use_prioritized_weights=mode)(data.clone()))
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+        torch.testing.assert_close(outs[0][key], outs[1][key], **EXACT, msg=key)
+
+
+def test_multi_task_skip_done_states_keeps_each_samples_alpha() -> None:
+    from torchrl.objectives.sac import compute_rsample_log_prob
+
+    gamma, alphas = 0.9, torch.tensor([0.1, 1.0, 10.0])
+    batch = _multi_task_batch(torch.tensor([0, 1, 2, 0, 1, 2]))
+    loss = _multi_task_loss(skip_done_states=True)
+    loss.make_value_estimator(gamma=gamma)
+    with torch.no_grad():
+        loss.log_alpha.copy_(alphas.log())
+    torch.manual_seed(3)
+    target = loss._compute_target_v2(batch)
+
+    # By hand: a' ~ π(·|s') on the rows whose s' is not done, a' = 0 and log π = 0 on the others.
+    nxt = batch[keys.NEXT].copy()
+    keep = ~nxt[keys.DONE].squeeze(-1)
+    assert keep.tolist() == [False, True, True, True, True, False]
+    torch.manual_seed(3)
+    with torch.no_grad():
+        with loss.actor_network_params.to_module(loss.actor_network):
+            action, log_prob = compute_rsample_log_prob(loss.actor_network.get_dist(nxt[keep]))
+        full_action = torch.zeros(BATCH, ACT_DIM).masked_scatter(keep.unsqueeze(-1), action)
+        full_log_prob = torch.zeros(BATCH).masked_scatter(keep, log_prob)
+        nxt[keys.ACTION] = full_action
+        q = []
+        for k in range(loss.num_qvalue_nets):
+            with loss.target_qvalue_network_params[k].to_module(loss.qvalue_network):
+                q.append(loss.qvalue_network(nxt.copy())[keys.STATE_ACTION_VALUE].squeeze(-1))
+    soft_value = torch.stack(q).min(0)[0] - alphas[batch[keys.TASK_ID]] * full_log_prob
+    not_terminated = (~nxt[keys.TERMINATED]).squeeze(-1).float()
+    expected = nxt[keys.REWARD].squeeze(-1) + gamma * not_terminated * soft_value
+    torch.testing.assert_close(target, expected)
