@@ -424,9 +424,10 @@ def test_td_error_updates_a_prioritized_buffer(storage_ndim: int, segment_trees)
     index = sample["index"]
     if storage_ndim == 2:
         index = index[:, 0] * NUM_TASKS + index[:, 1]  # the [time, task] storage, raveled
-    tree = rb.sampler._sum_tree
+    state = rb.sampler.state_dict()  # the sampler's public state: its trees and epsilon
+    tree = state["_sum_tree"]
     for k, i in enumerate(index.tolist()):
-        candidates = td_error[index == i] + rb.sampler._eps
+        candidates = td_error[index == i] + state["_eps"]
         assert torch.isclose(torch.as_tensor(tree[i]), candidates, rtol=1e-5, atol=1e-7).any(), k
 
 
