@@ -41,8 +41,9 @@ lock-check: install
 train: install
 	$(BIN)/python recipes/train.py +experiment=quickstart_mt10 $(ARGS)
 
-## Lint + the fast test tier (what CI runs).
+## Lint, the lock check and the fast test tier (what CI runs).
 test: install
+	$(BIN)/python scripts/lock.py check
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -m "not slow and not gpu" $(ARGS)
