@@ -1,8 +1,7 @@
 #!/usr/bin/env bash
 # GPU check, sized to finish within 10 minutes on a one-GPU machine:
 #   1. install the package (offline from a wheel folder when the machine has no network);
-#   2. time one full SAC update per architecture, eager (fused PTSL and CARE, their plain
-#      autograd ops, CARE+PTSL with z copied onto the rows) and torch.compile'd;
+#   2. time one full SAC update per architecture, eager and torch.compile'd;
 #   3. time the module step (forward + backward of actor + twin critics) per architecture,
 #      with the critics vmapped as SACLoss runs them, and split into fixed and per-row cost;
 #   4. train CARE+PTSL on MT10 (paper protocol) for as many steps as fit in TRAIN_SECONDS;
@@ -29,8 +28,8 @@ DEVICE=${DEVICE:-cuda}
 TRAIN_SECONDS=${TRAIN_SECONDS:-300}
 ENV_STRATEGY=${ENV_STRATEGY:-async}
 COMPILE=${COMPILE:-true}
-BENCH_ARGS=${BENCH_ARGS:---quick --autograd-ptsl --autograd-care --unfolded --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
-MODULE_ARGS=${MODULE_ARGS:---quick --no-gather --split-batch 50 --autograd-ptsl --autograd-care --unfolded}
+BENCH_ARGS=${BENCH_ARGS:---quick --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
+MODULE_ARGS=${MODULE_ARGS:---quick --no-gather --split-batch 50}
 PY=${PY:-python3}
 mkdir -p "$OUT"
 start=$(date +%s)

@@ -7,15 +7,7 @@ over their stacked parameters; ``--critics separate`` calls them one after the o
 (each network then pays its per-call cost on its own). Ids are task-balanced (the
 ``grouped_task_ids`` layout) and run inside ``task_grouped()``, as the training recipe does.
 PTSL architectures are also timed on random ids (the ``bucketed`` path) and with the authors'
-per-sample weight gather (``gather``), with ``--autograd-ptsl`` on grouped ids without the
-backbone's fused function (``autograd``), and CARE architectures with ``--autograd-care``
-without the encoder's fused function (``ag-care``), and CARE+PTSL with ``--unfolded`` with
-CARE's task encoding copied onto every row of the PTSL trunks' input instead of taken once per
-task (``unfolded``; ``fold_task_encoding=False``), and with ``--torch-vmap-route`` the CARE and
-PTSL families with their fused functions taking torch's generic ``autograd.Function`` handler
-under the critics' vmap instead of the direct route (``torch-vmap``; ``DIRECT_VMAP=False``), and
-with ``--python-bodies`` the same families with their fused functions' Python bodies instead
-of the compiled ones (``py-bodies``; ``ptsl_torchrl.modules.native``).
+per-sample weight gather (``gather``).
 
 Rounds interleave all configurations (every other round in reverse order) so that machine
 noise hits them alike and none always runs after the same neighbour; the best round of
@@ -27,11 +19,6 @@ benchmark.
     python benchmarks/module_throughput.py             # paper presets, MT10 and MT50
     python benchmarks/module_throughput.py --quick     # fewer rounds (about a minute)
     python benchmarks/module_throughput.py --threads 1 --clock cpu   # steadier on a busy machine
-    python benchmarks/module_throughput.py --autograd-ptsl   # + PTSL without its fused function
-    python benchmarks/module_throughput.py --autograd-care   # + CARE without its fused function
-    python benchmarks/module_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
-    python benchmarks/module_throughput.py --torch-vmap-route   # + torch's vmap handler instead
-    python benchmarks/module_throughput.py --python-bodies   # + the fused bodies in Python
     python benchmarks/module_throughput.py --families care_ptsl   # the headline's two families only
     python benchmarks/module_throughput.py --split-batch 50   # + fixed and per-row cost of each
     python benchmarks/module_throughput.py --critics separate   # two critic calls, no vmap
@@ -70,16 +57,8 @@ from collections.abc import Callable, Iterator, Mapping
 import torch
 from tensordict import TensorDict
 
-from ptsl_torchrl.models import ActorNetwork, QNetwork, make_networks, make_qvalue_nets
-from ptsl_torchrl.modules import (
-    CAREEncoder,
-    PTSLBackbone,
-    fused_function,
-    grouped_task_ids,
-    native,
-    set_task_dispatch,
-    task_grouped,
-)
+from ptsl_torchrl.models import make_networks, make_qvalue_nets
+from ptsl_torchrl.modules import grouped_task_ids, set_task_dispatch, task_grouped
 from ptsl_torchrl.modules.task_embeddings import metaworld_task_names
 from ptsl_torchrl.params import ACTION_DIM, PRESETS
 
@@ -88,18 +67,6 @@ from ptsl_torchrl.params import ACTION_DIM, PRESETS
 FAMILIES = ("mtsac", "mtsac_matched", "mtmhsac", "softmod", "care", "care_ptsl", "ptsl")
 BASELINE = "mtsac_matched"
 PTSL_ARCHS = ("care_ptsl", "ptsl")
-CARE_ARCHS = ("care", "care_ptsl")
-
-
-#: Variants of the grouped path: PTSL backbones with their plain autograd ops
-#: (``PTSLBackbone.fused``), CARE encoders with theirs (``CAREEncoder.fused``), CARE's task
-#: encoding copied onto every row of a PTSL trunk's input (``fold_task_encoding``), and the fused
-#: functions under vmap through torch's generic handler (``fused_function.DIRECT_VMAP``), and
-#: the fused functions' Python bodies instead of the compiled ones (``native.use_native``).
-GROUPED_VARIANTS = ("autograd", "ag-care", "unfolded", "torch-vmap", "py-bodies")
-#: Families with a fused function (CARE's, PTSL's or both).
-FUSED_ARCHS = tuple(dict.fromkeys(CARE_ARCHS + PTSL_ARCHS))
-
 #: How a step runs the twin critics: one vmapped call over their stacked parameters (SACLoss's
 #: way, the default) or two calls one after the other.
 CRITICS = ("vmap", "separate")
@@ -168,24 +135,14 @@ def make_step(
 ) -> Callable[[], None]:
     """A closure running one forward + backward of the preset's actor and twin critics.
 
-    ``dispatch``: ``"grouped"``, ``"bucketed"``, ``"gather"``, or one of ``GROUPED_VARIANTS``.
+    ``dispatch``: ``"grouped"``, ``"bucketed"`` or ``"gather"``.
     ``critics``: how the twin critics run (``twin_critics``). ``overrides``: see
     ``preset_networks``.
     """
-    variant = dispatch if dispatch in GROUPED_VARIANTS else None
-    if variant is not None:
-        dispatch = "grouped"
     preset = PRESETS[name]
     nets = actor, q1, q2 = tuple(net.to(device) for net in preset_networks(name, overrides))
     for net in nets:
         set_task_dispatch(net, "auto" if dispatch == "grouped" else dispatch)
-        for module in net.modules():
-            if isinstance(module, PTSLBackbone):
-                module.fused = variant != "autograd"
-            elif isinstance(module, CAREEncoder):
-                module.fused = variant != "ag-care"
-            elif isinstance(module, ActorNetwork | QNetwork):
-                module.fold_task_encoding = variant != "unfolded"
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(batch_size, preset.observation_dim, generator=gen).to(device)
     action = (torch.rand(batch_size, ACTION_DIM, generator=gen) * 2 - 1).to(device)
@@ -199,26 +156,11 @@ def make_step(
     def step() -> None:
         for p in params:
             p.grad = None
-        with (
-            task_grouped(dispatch == "grouped"),
-            vmap_route(variant != "torch-vmap"),
-            native.use_native(False) if variant == "py-bodies" else contextlib.nullcontext(),
-        ):
+        with task_grouped(dispatch == "grouped"):
             out = actor(obs, task_id).sum() + twin_q(obs, action, task_id)
             out.backward()
 
     return step
-
-
-@contextlib.contextmanager
-def vmap_route(direct: bool) -> Iterator[None]:
-    """While open, the fused functions take the direct route under vmap (or torch's handler)."""
-    before = fused_function.DIRECT_VMAP
-    fused_function.DIRECT_VMAP = direct and before
-    try:
-        yield
-    finally:
-        fused_function.DIRECT_VMAP = before
 
 
 #: The ``--memory-load`` process: one thread streaming 64 MiB copies, far beyond any cache.
@@ -316,36 +258,6 @@ def main() -> None:
     )
     parser.add_argument("--no-gather", action="store_true", help="skip the per-sample gather")
     parser.add_argument(
-        "--autograd-ptsl",
-        action="store_true",
-        help="also time the grouped PTSL configs with the backbone's plain autograd ops "
-        "(PTSLBackbone.fused=False): a same-run before/after of the fused function",
-    )
-    parser.add_argument(
-        "--autograd-care",
-        action="store_true",
-        help="also time the grouped CARE configs with the encoder's plain autograd ops "
-        "(CAREEncoder.fused=False): a same-run before/after of its fused function",
-    )
-    parser.add_argument(
-        "--unfolded",
-        action="store_true",
-        help="also time grouped CARE+PTSL with CARE's task encoding copied onto every row of "
-        "the trunks' input (fold_task_encoding=False)",
-    )
-    parser.add_argument(
-        "--torch-vmap-route",
-        action="store_true",
-        help="also time the grouped CARE and PTSL configs with their fused functions going "
-        "through torch's generic autograd.Function handler under the critics' vmap",
-    )
-    parser.add_argument(
-        "--python-bodies",
-        action="store_true",
-        help="also time the grouped CARE and PTSL configs with their fused functions' Python "
-        "bodies instead of the compiled ones (a same-run before/after of the extension)",
-    )
-    parser.add_argument(
         "--critics",
         choices=CRITICS,
         default="vmap",
@@ -371,8 +283,7 @@ def main() -> None:
         default=None,
         metavar="N",
         help="also time the grouped configs at batch N (in the same rounds) and split each "
-        "step into a fixed cost per step and a cost per row; N of at least the task count "
-        "(10, 50) keeps the fused grouped path",
+        "step into a fixed cost per step and a cost per row",
     )
     parser.add_argument(
         "--stat",
@@ -401,16 +312,6 @@ def main() -> None:
         for arch in families:
             name = f"{arch}_{bench.lower()}{suffix}"
             dispatches = ["grouped"]
-            if arch in PTSL_ARCHS and args.autograd_ptsl:
-                dispatches.append("autograd")
-            if arch in CARE_ARCHS and args.autograd_care:
-                dispatches.append("ag-care")
-            if arch == "care_ptsl" and args.unfolded:
-                dispatches.append("unfolded")
-            if arch in FUSED_ARCHS and args.torch_vmap_route:
-                dispatches.append("torch-vmap")
-            if arch in FUSED_ARCHS and args.python_bodies:
-                dispatches.append("py-bodies")
             if arch in PTSL_ARCHS:
                 dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
             for dispatch in dispatches:
@@ -472,8 +373,7 @@ def main() -> None:
         f"batch {args.batch_size}, {args.threads} threads, {args.rounds} rounds x {args.iters} "
         f"steps, {args.clock} clock, {args.observation} presets, ratios: {args.stat}"
         f"{', under memory load' if args.memory_load else ''}, {device}; forward + backward of "
-        f"actor + twin critics ({args.critics}); fused bodies: "
-        f"{'compiled' if native.available() else 'Python'}"
+        f"actor + twin critics ({args.critics})"
     )
     print(
         f"{'benchmark':9s} {'preset':14s} {'task path':9s} {'ms/step':>8s} {'median':>8s} "
@@ -502,36 +402,6 @@ def main() -> None:
         for bench in args.benchmarks:
             rounds = spread((bench, "care_ptsl", "grouped"), (bench, BASELINE, "grouped"))
             print(f"care_ptsl/mtsac per-round ratios ({bench}): {rounds}")
-    if args.autograd_ptsl:
-        before = max(
-            over((bench, "care_ptsl", "autograd"), (bench, BASELINE, "grouped"))
-            for bench in args.benchmarks
-        )
-        print(f"care_ptsl/mtsac ratio (autograd PTSL ops): {before:.2f}")
-    if args.autograd_care:
-        before = max(
-            over((bench, "care_ptsl", "ag-care"), (bench, BASELINE, "grouped"))
-            for bench in args.benchmarks
-        )
-        print(f"care_ptsl/mtsac ratio (autograd CARE ops): {before:.2f}")
-    if args.unfolded:
-        before = max(
-            over((bench, "care_ptsl", "unfolded"), (bench, BASELINE, "grouped"))
-            for bench in args.benchmarks
-        )
-        print(f"care_ptsl/mtsac ratio (task encoding not folded): {before:.2f}")
-    if args.torch_vmap_route:
-        before = max(
-            over((bench, "care_ptsl", "torch-vmap"), (bench, BASELINE, "grouped"))
-            for bench in args.benchmarks
-        )
-        print(f"care_ptsl/mtsac ratio (torch's vmap handler): {before:.2f}")
-    if args.python_bodies:
-        before = max(
-            over((bench, "care_ptsl", "py-bodies"), (bench, BASELINE, "grouped"))
-            for bench in args.benchmarks
-        )
-        print(f"care_ptsl/mtsac ratio (Python fused bodies): {before:.2f}")
     print(f"care_ptsl/mtsac ratio: {headline:.2f}")
 
 

@@ -25,10 +25,6 @@ Examples::
     python benchmarks/update_throughput.py --threads 1 --clock cpu   # steadier on a busy machine
     python benchmarks/update_throughput.py --device cuda --compile
     python benchmarks/update_throughput.py --presets mtsac_mt10_v3 care_ptsl_mt10_v3
-    python benchmarks/update_throughput.py --autograd-ptsl   # + PTSL without its fused function
-    python benchmarks/update_throughput.py --autograd-care   # + CARE without its fused function
-    python benchmarks/update_throughput.py --unfolded   # + CARE+PTSL with z copied onto every row
-    python benchmarks/update_throughput.py --python-bodies   # + the fused bodies in Python
 """
 
 from __future__ import annotations
@@ -44,8 +40,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ptsl_torchrl import keys
-from ptsl_torchrl.models import ActorNetwork, QNetwork, make_qvalue_nets
-from ptsl_torchrl.modules import CAREEncoder, PTSLBackbone, grouped_task_ids, native
+from ptsl_torchrl.models import make_qvalue_nets
+from ptsl_torchrl.modules import grouped_task_ids
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 from ptsl_torchrl.params import ACTION_DIM, PRESETS, build_preset, count_parameters
 from ptsl_torchrl.targets import make_target_updater
@@ -58,29 +54,6 @@ FAMILIES = ("mtsac", "mtsac_matched", "mtmhsac", "softmod", "care", "care_ptsl",
 BASELINE = "mtsac_matched"
 PAPER_BASELINE = "mtsac"
 STATES = {"v3": "_v3", "v1": ""}
-#: Families with a PTSL backbone, timed a second time with ``--autograd-ptsl``.
-PTSL_FAMILIES = ("care_ptsl", "ptsl")
-#: Mode of those extra cases: the backbone's plain autograd ops instead of its fused function.
-AUTOGRAD_MODE = "autograd"
-#: Families with a CARE encoder, timed a second time with ``--autograd-care``, in this mode.
-CARE_FAMILIES = ("care",)
-AUTOGRAD_CARE_MODE = "ag-care"
-#: Families whose CARE encoder feeds a PTSL trunk, timed a second time with ``--unfolded``, in
-#: this mode: ``z`` copied onto every row of the trunk's input instead of taken once per task
-#: (``fold_task_encoding=False``).
-FOLD_FAMILIES = ("care_ptsl",)
-UNFOLDED_MODE = "unfolded"
-#: Families with a fused function, timed a second time with ``--python-bodies``, in this mode:
-#: the fused functions' Python bodies instead of the compiled ones (``native.use_native``).
-FUSED_FAMILIES = ("care", "care_ptsl", "ptsl")
-PY_BODIES_MODE = "py-bodies"
-#: The eager variants, each timed for its families only and compared with the eager baseline.
-VARIANT_FAMILIES = {
-    AUTOGRAD_MODE: PTSL_FAMILIES,
-    AUTOGRAD_CARE_MODE: CARE_FAMILIES,
-    UNFOLDED_MODE: FOLD_FAMILIES,
-    PY_BODIES_MODE: FUSED_FAMILIES,
-}
 
 
 @dataclass
@@ -154,20 +127,10 @@ def build_case(
 ) -> _Case:
     """The preset's networks, loss, optimizers, target updater and update function.
 
-    ``mode``: ``"eager"``, ``"compiled"``, or one of the eager variants: PTSL backbones with
-    their plain autograd ops (``PTSLBackbone.fused``), the CARE encoders with theirs
-    (``CAREEncoder.fused``), CARE's task encoding copied onto every row of a PTSL trunk's
-    input (``fold_task_encoding``), or the fused functions' Python bodies (``native``).
+    ``mode``: ``"eager"`` or ``"compiled"``.
     """
     spec = PRESETS[preset]
     actor, qvalue = build_preset(preset)
-    for module in (*actor.modules(), *qvalue.modules()):
-        if isinstance(module, PTSLBackbone):
-            module.fused = mode != AUTOGRAD_MODE
-        elif isinstance(module, CAREEncoder):
-            module.fused = mode != AUTOGRAD_CARE_MODE
-        elif isinstance(module, ActorNetwork | QNetwork):
-            module.fold_task_encoding = mode != UNFOLDED_MODE
     num_params = count_parameters(actor, qvalue, spec.num_tasks)["paper"]
     loss = MultiTaskSACLoss(
         actor.to(device),
@@ -184,13 +147,6 @@ def build_case(
         grouped=grouped,
         compile=mode == "compiled",
     )
-    if mode == PY_BODIES_MODE:
-        compiled_bodies_update = update
-
-        def update(batch: TensorDict) -> TensorDict:
-            with native.use_native(False):
-                return compiled_bodies_update(batch)
-
     batch = make_batch(preset, batch_size, device)
     return _Case(preset, mode, num_params, update, batch)
 
@@ -258,12 +214,11 @@ def ratio(
 ) -> float | None:
     """ms of ``case`` / ms of the ``baseline`` family on the same benchmark and mode.
 
-    The autograd-path cases compare with the eager baseline. ``None`` if either is missing.
+    ``None`` if either is missing.
     """
     if case is None:
         return None
-    mode = "eager" if case.mode in VARIANT_FAMILIES else case.mode
-    base = _find(cases, baseline, case.benchmark, mode)
+    base = _find(cases, baseline, case.benchmark, case.mode)
     return None if base is None else _over(case, base, stat)
 
 
@@ -330,31 +285,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="do not declare the batches task-grouped (arbitrary-id path)",
     )
-    parser.add_argument(
-        "--autograd-ptsl",
-        action="store_true",
-        help="also time the PTSL families with the backbone's plain autograd ops "
-        "(PTSLBackbone.fused=False), interleaved with the rest: a same-run before/after "
-        "of the fused function",
-    )
-    parser.add_argument(
-        "--autograd-care",
-        action="store_true",
-        help="also time the CARE families with the encoder's plain autograd ops "
-        "(CAREEncoder.fused=False), interleaved with the rest",
-    )
-    parser.add_argument(
-        "--unfolded",
-        action="store_true",
-        help="also time CARE+PTSL with CARE's task encoding copied onto every row of the "
-        "trunk's input (fold_task_encoding=False), interleaved with the rest",
-    )
-    parser.add_argument(
-        "--python-bodies",
-        action="store_true",
-        help="also time the CARE and PTSL families with their fused functions' Python bodies "
-        "instead of the compiled ones",
-    )
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
@@ -380,19 +310,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     presets = args.presets or default_presets(args.state)
     modes = ["eager"] + ["compiled"] * args.compile
-    modes += [AUTOGRAD_MODE] * args.autograd_ptsl + [AUTOGRAD_CARE_MODE] * args.autograd_care
-    modes += [UNFOLDED_MODE] * args.unfolded + [PY_BODIES_MODE] * args.python_bodies
     print(
         f"device={device} threads={torch.get_num_threads()} batch={args.batch_size} "
         f"order={args.order} grouped={not args.no_grouped} clock={args.clock} "
-        f"torch={torch.__version__} fused_bodies="
-        f"{'compiled' if native.available() else 'Python'}"
+        f"torch={torch.__version__}"
     )
     cases = []
     for mode in modes:
         for preset in presets:
-            if mode in VARIANT_FAMILIES and not preset.startswith(VARIANT_FAMILIES[mode]):
-                continue
             case = build_case(
                 preset,
                 batch_size=args.batch_size,
@@ -450,18 +375,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.compile:
         value = ratio(cases, _find(cases, "care_ptsl", "MT10", "compiled"), args.stat)
         print(f"care_ptsl/mtsac ratio (compiled): {_fmt(value)}  (target <= 1.15)")
-    if args.autograd_ptsl:
-        value = ratio(cases, _find(cases, "care_ptsl", "MT10", AUTOGRAD_MODE), args.stat)
-        print(f"care_ptsl/mtsac ratio (autograd PTSL ops): {_fmt(value)}")
-    if args.autograd_care:
-        value = ratio(cases, _find(cases, "care_ptsl", "MT10", AUTOGRAD_CARE_MODE), args.stat)
-        print(f"care_ptsl/mtsac ratio (autograd CARE ops): {_fmt(value)}")
-    if args.unfolded:
-        value = ratio(cases, _find(cases, "care_ptsl", "MT10", UNFOLDED_MODE), args.stat)
-        print(f"care_ptsl/mtsac ratio (task encoding not folded): {_fmt(value)}")
-    if args.python_bodies:
-        value = ratio(cases, _find(cases, "care_ptsl", "MT10", PY_BODIES_MODE), args.stat)
-        print(f"care_ptsl/mtsac ratio (Python fused bodies): {_fmt(value)}")
     headline = _find(cases, "care_ptsl", "MT10", "eager")
     base = _find(cases, BASELINE, "MT10", "eager")
     if args.stat == "paired" and headline is not None and base is not None:

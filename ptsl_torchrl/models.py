@@ -87,34 +87,6 @@ LOG_STD_MAX = 2.0
 # ============================================================================================
 
 
-#: Fewest rows a batch needs for the actor and Q networks to fold CARE's task encoding into the
-#: PTSL trunk (see ``_split_encoding``). The saving grows with the rows, the cost (a few more,
-#: small ops) does not: below this, e.g. when acting with one env per task, copying ``z`` onto
-#: the rows is as fast or faster.
-FOLD_MIN_ROWS = 256
-
-
-def _split_encoding(
-    net: ActorNetwork | QNetwork, observation: Tensor, task_id: Tensor
-) -> tuple[Tensor, Tensor] | None:
-    """``(e, z)`` if the encoder can give its task encodings apart and the trunk folds them.
-
-    CARE's output ``[e ; z_j]`` repeats ``z_j`` on every row of task ``j``; a PTSL trunk on a
-    grouped batch takes ``z`` once per task instead (``forward_with_task_features``), which
-    takes ``d`` columns out of its first layer's matmuls. Same values and gradients.
-    """
-    encoder, trunk = net.encoder, net.trunk
-    if (
-        not net.fold_task_encoding
-        or not hasattr(encoder, "forward_split")
-        or not hasattr(trunk, "folds_task_features")
-        or task_id.numel() < FOLD_MIN_ROWS
-        or not trunk.folds_task_features(task_id.numel())
-    ):
-        return None
-    return encoder.forward_split(observation, task_id)
-
-
 class ActorNetwork(nn.Module):
     """``trunk(encoder(s, j), j)``: the policy trunk of every architecture but Soft-Mod.
 
@@ -124,13 +96,6 @@ class ActorNetwork(nn.Module):
             append); its ``task_encoder`` submodule, if any, is the language/task encoder.
         trunk: ``(x (*B, F), task_id (*B,)) -> (*B, 2 |A|)``.
 
-    Attributes:
-        fold_task_encoding: where the encoder gives its per-task part apart
-            (:meth:`~ptsl_torchrl.modules.CAREEncoder.forward_split`) and the trunk takes it
-            once per task (:meth:`~ptsl_torchrl.modules.PTSLBackbone.forward_with_task_features`),
-            pass it that way (default ``True``; batches of ``FOLD_MIN_ROWS`` rows or more):
-            same values and gradients, less work.
-
     Shapes:
         ``forward(observation (*B, I), task_id (*B,)) -> (*B, 2 |A|)`` (loc and raw log-std).
     """
@@ -139,16 +104,11 @@ class ActorNetwork(nn.Module):
         super().__init__()
         self.encoder = encoder
         self.trunk = trunk
-        self.fold_task_encoding = True
 
     def forward(self, observation: Tensor, task_id: Tensor) -> Tensor:
         """Policy parameters ``(*B, 2 |A|)`` of each row."""
         if self.encoder is None:
             return self.trunk(observation, task_id)
-        split = _split_encoding(self, observation, task_id)
-        if split is not None:
-            e, z = split
-            return self.trunk.forward_with_task_features(e, z, task_id, at=e.shape[-1])
         return self.trunk(self.encoder(observation, task_id), task_id)
 
 
@@ -159,9 +119,6 @@ class QNetwork(nn.Module):
         encoder: as for :class:`ActorNetwork`.
         trunk: ``(x (*B, F + |A|), task_id (*B,)) -> (*B, 1)``.
 
-    Attributes:
-        fold_task_encoding: as for :class:`ActorNetwork`.
-
     Shapes:
         ``forward(observation (*B, I), action (*B, A), task_id (*B,)) -> (*B, 1)``.
     """
@@ -170,18 +127,11 @@ class QNetwork(nn.Module):
         super().__init__()
         self.encoder = encoder
         self.trunk = trunk
-        self.fold_task_encoding = True
 
     def forward(self, observation: Tensor, action: Tensor, task_id: Tensor) -> Tensor:
         """Q value ``(*B, 1)`` of each row."""
         if self.encoder is None:
             return self.trunk(torch.cat([observation, action], dim=-1), task_id)
-        split = _split_encoding(self, observation, task_id)
-        if split is not None:
-            # [e ; z ; a] with z given once per task.
-            e, z = split
-            x = torch.cat([e, action], dim=-1)
-            return self.trunk.forward_with_task_features(x, z, task_id, at=e.shape[-1])
         x = self.encoder(observation, task_id)
         return self.trunk(torch.cat([x, action], dim=-1), task_id)
 

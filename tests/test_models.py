@@ -12,7 +12,6 @@ from torchrl.data import Bounded, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 
-from ptsl_torchrl import models
 from ptsl_torchrl.keys import ACTION, LOC, OBSERVATION, SCALE, STATE_ACTION_VALUE, TASK_ID
 from ptsl_torchrl.models import (
     ARCHS,
@@ -272,69 +271,6 @@ def test_networks_compile(arch):
             got_q = torch.compile(q, fullgraph=True)(obs, action, task_id)
             torch.testing.assert_close(got_a, actor(obs, task_id), rtol=1e-5, atol=1e-5)
             torch.testing.assert_close(got_q, q(obs, action, task_id), rtol=1e-5, atol=1e-5)
-
-
-def _fold_flags(module: nn.Module, fold: bool) -> None:
-    for sub in module.modules():
-        if hasattr(sub, "fold_task_encoding"):
-            sub.fold_task_encoding = fold
-
-
-@pytest.mark.filterwarnings(TARGET_WARNING)
-def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(
-    monkeypatch, fused_ptsl_task_at
-):
-    """CARE+PTSL with CARE's z taken once per task by the PTSL trunks (fold_task_encoding, the
-    default) and copied onto every row: the same losses and gradients, in SACLoss."""
-    from ptsl_torchrl.objectives import MultiTaskSACLoss
-
-    calls = fused_ptsl_task_at
-    monkeypatch.setattr(models, "FOLD_MIN_ROWS", 2 * T)  # fold this small batch too
-    actor, qvalue = _build("care_ptsl")
-    loss = MultiTaskSACLoss(
-        actor.double(), make_qvalue_nets(qvalue.double()), num_tasks=T, loss_function="l2"
-    )
-    with torch.no_grad():  # projections start at zero: give every gradient path a value
-        for name, p in loss.named_parameters():
-            if "projections" in name:
-                p.normal_(0.0, 0.1)
-    batch = _sac_batch(2 * T, grouped=True).apply(
-        lambda t: t.double() if t.is_floating_point() else t
-    )
-    results = {}
-    for fold in (True, False):
-        _fold_flags(loss.actor_network, fold)
-        _fold_flags(loss.qvalue_network, fold)
-        loss.zero_grad()
-        calls.clear()
-        torch.manual_seed(1)
-        with task_grouped():
-            out = loss(batch.clone())
-        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        # actor, critics, target critics, critics in the actor loss: every PTSL call folded.
-        assert calls and all((at is not None) == fold for at in calls)
-        results[fold] = (
-            {k: v.detach() for k, v in out.items() if v.is_floating_point()},
-            {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None},
-        )
-    (got_out, got_grads), (want_out, want_grads) = results[True], results[False]
-    assert got_out.keys() == want_out.keys() and got_grads.keys() == want_grads.keys()
-    for key in want_out:
-        torch.testing.assert_close(got_out[key], want_out[key], msg=key)
-    for name in want_grads:
-        torch.testing.assert_close(got_grads[name], want_grads[name], msg=name)
-
-
-def test_small_batches_copy_the_task_encoding(fused_ptsl_task_at):
-    """Below FOLD_MIN_ROWS (acting with one env per task) z is copied onto the rows."""
-    calls = fused_ptsl_task_at
-    _, qvalue = _build("care_ptsl")
-    rows = -(-models.FOLD_MIN_ROWS // T) * T  # the smallest grouped batch that folds
-    with torch.no_grad(), task_grouped():
-        qvalue(_sac_batch(T, grouped=True))
-        assert calls == [None]
-        qvalue(_sac_batch(rows, grouped=True))
-        assert calls[1:] == [50]  # z starts after CARE's 50 state features
 
 
 if __name__ == "__main__":

@@ -18,8 +18,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ptsl_torchrl.modules.care_fused import CARELayout, fused_grouped_care
-from ptsl_torchrl.modules.fused_function import fused_applies
 from ptsl_torchrl.modules.layers import BatchedLinear, check_positive, make_mlp, xavier_init_
 from ptsl_torchrl.modules.ptsl import (
     TASK_DISPATCHES,
@@ -141,10 +139,6 @@ class CAREEncoder(nn.Module):
         task_encoder: :class:`CARETaskEncoder` (language projection + MLP); the paper's parameter
             count excludes it.
         out_features: ``feature_dim + task_encoding_dim``.
-        fused: on the grouped path, run the whole encoder as one autograd function with a
-            hand-written backward (:mod:`~ptsl_torchrl.modules.care_fused`; default ``True``)
-            instead of autograd ops; same values and gradients. Not used under
-            ``torch.compile``, which fuses the autograd ops itself.
 
     Examples:
         >>> enc = CAREEncoder(obs_dim=12, task_embeddings=torch.randn(10, 384))
@@ -190,10 +184,6 @@ class CAREEncoder(nn.Module):
         self.expert_in = BatchedLinear(num_experts, obs_dim, hidden_dim)
         self.expert_out = BatchedLinear(num_experts, hidden_dim, feature_dim)
         self.attention = make_mlp(task_encoding_dim, hidden_dim, num_experts, 2)
-        self.fused = True
-        # The fused function's layout and where its tensors live (module, attribute), cached.
-        self._layout: tuple[CARELayout, list[tuple[nn.Module, str]]] | None = None
-        self._layout_key: tuple[int, ...] = ()
 
     @property
     def num_tasks(self) -> int:
@@ -254,81 +244,6 @@ class CAREEncoder(nn.Module):
         # times faster on CPU than the accumulating index_put of ``table[task_id]``.
         return table.index_select(0, task_id.reshape(-1)).reshape(*task_id.shape, n)
 
-    def _fused_layout(self) -> tuple[CARELayout, list[tuple[nn.Module, str]]] | None:
-        """The fused function's layout and its tensors' (module, attribute), or None.
-
-        The function knows ``Linear``/``ReLU`` stacks only: a task encoder or attention network
-        replaced by something else keeps the autograd path.
-        """
-        # Cached, keyed by the submodules themselves (one replaced later is seen) and the
-        # detach flags (public attributes).
-        te = self.task_encoder
-        key = tuple(
-            id(m)
-            for seq in (te.projection, te.mlp, self.attention)
-            for m in (seq, *seq._modules.values())
-        )
-        flags = (
-            self.detach_task_encoding,
-            self.detach_task_encoding_in_attention,
-            self.detach_state_encoding,
-        )
-        key = (*flags, id(te), id(self.expert_in), id(self.expert_out), *key)
-        if self._layout_key == key:
-            return self._layout
-        self._layout, self._layout_key = None, key
-        names = ["task_encoder.embeddings"]
-
-        def chain(prefix: str, seq: nn.Module) -> tuple[bool, list] | None:
-            if not isinstance(seq, nn.Sequential):
-                return None
-            leading_relu, layers = False, []
-            for idx, sub in seq.named_children():
-                if isinstance(sub, nn.ReLU) and not sub.inplace:
-                    if layers:
-                        if layers[-1][2]:
-                            return None  # two ReLUs in a row
-                        layers[-1][2] = True
-                    else:
-                        leading_relu = True
-                elif isinstance(sub, nn.Linear) and sub.bias is not None:
-                    names.extend([f"{prefix}.{idx}.weight", f"{prefix}.{idx}.bias"])
-                    layers.append([len(names) - 2, len(names) - 1, False])
-                else:
-                    return None
-            return leading_relu, [tuple(layer) for layer in layers]
-
-        projection = chain("task_encoder.projection", te.projection)
-        mlp = chain("task_encoder.mlp", te.mlp)
-        attention = chain("attention", self.attention)
-        if projection is None or mlp is None or attention is None or mlp[0] or attention[0]:
-            return None
-        if not projection[1] or not projection[1][-1][2]:
-            return None  # the projection must end in a ReLU for the two stacks to chain
-        names += ["expert_in.weight", "expert_in.bias", "expert_out.weight", "expert_out.bias"]
-        n = len(names)
-        layout_task = (*projection[1], *mlp[1])
-        layout = CARELayout(
-            embeddings=0,
-            input_relu=projection[0],
-            task_chain=layout_task,
-            attention_chain=tuple(attention[1]),
-            expert_in=(n - 4, n - 3),
-            expert_out=(n - 2, n - 1),
-            num_tasks=self.num_tasks,
-            detach_task_encoding=self.detach_task_encoding,
-            detach_task_encoding_in_attention=self.detach_task_encoding_in_attention,
-            detach_state_encoding=self.detach_state_encoding,
-            task_params=tuple(i for w, b, _ in layout_task for i in (w, b)),
-            attention_params=tuple(i for w, b, _ in attention[1] for i in (w, b)),
-        )
-        slots = [
-            (self.get_submodule(mod), attr)
-            for mod, _, attr in (name.rpartition(".") for name in names)
-        ]
-        self._layout = (layout, slots)
-        return self._layout
-
     def _grouped_state_encoding(self, observation: Tensor, w_all: Tensor, per_task: int) -> Tensor:
         """``e`` ``(T, P, f)`` of a task-major batch with ``P`` rows per task (autograd ops)."""
         out = self.expert_out
@@ -367,55 +282,6 @@ class CAREEncoder(nn.Module):
         e = hw @ out.weight.flatten(0, 1) + e_bias  # (*B, f)
         return e if z_all is None else (e, z[0])
 
-    def _run_fused(
-        self, observation: Tensor, *, split: bool
-    ) -> Tensor | tuple[Tensor, Tensor] | None:
-        """The fused function on a grouped batch (see ``fused``); None where it cannot run."""
-        if not self.fused or not fused_applies():
-            return None
-        fused = self._fused_layout()
-        if fused is None:
-            return None
-        layout, slots = fused
-        # Read at call time, not cached: TorchRL swaps parameters in (to_module, vmap) as plain
-        # tensors, which get_parameter would refuse.
-        params = [getattr(mod, attr) for mod, attr in slots]
-        return fused_grouped_care(observation.reshape(-1, self.obs_dim), params, layout, split)
-
-    def forward_split(self, observation: Tensor, task_id: Tensor) -> tuple[Tensor, Tensor] | None:
-        """The state encoding and the task encodings apart, on the grouped path.
-
-        :meth:`forward` returns ``[e ; z_j]`` on every row; a consumer that is linear in ``z``
-        (:meth:`~ptsl_torchrl.modules.PTSLBackbone.forward_with_task_features`) can instead
-        take the ``T`` task encodings once.
-
-        Args:
-            observation: ``(*B, obs_dim)``.
-            task_id: ``(*B,)`` integer task ids.
-
-        Returns:
-            ``e`` ``(*B, feature_dim)`` and ``z`` ``(T, task_encoding_dim)``, with the detach
-            options applied, such that ``forward`` is ``cat([e, z[task_id]], -1)``; or ``None``
-            where the batch does not take the grouped path (see ``task_dispatch``).
-        """
-        if not self._is_grouped(task_id):
-            return None
-        split = self._run_fused(observation, split=True)
-        if split is not None:
-            e, z = split
-        else:
-            w_all, z = self._task_tables()
-            grouped = self._grouped_size(task_id)
-            if grouped is None:  # unequal counts: the autograd ops gather by id
-                e = self._gathered(observation, task_id, w_all)
-            else:
-                e = self._grouped_state_encoding(observation, w_all, grouped[1])
-        if self.detach_state_encoding:
-            e = e.detach()
-        if self.detach_task_encoding:
-            z = z.detach()
-        return e.reshape(*task_id.shape, self.feature_dim), z
-
     def forward(self, observation: Tensor, task_id: Tensor) -> Tensor:
         """Encode the state of each row with its task's mixture of experts.
 
@@ -427,10 +293,6 @@ class CAREEncoder(nn.Module):
             ``(*B, feature_dim + task_encoding_dim)``: ``[e ; z]``.
         """
         f, d = self.feature_dim, self.task_encoding_dim
-        if self._is_grouped(task_id):
-            out = self._run_fused(observation, split=False)
-            if out is not None:
-                return out.view(*task_id.shape, f + d)
         w_all, z_all = self._task_tables()
         grouped = self._grouped_size(task_id)
         if grouped is not None:

@@ -61,9 +61,6 @@ from typing import Literal, get_args
 import torch
 from torch import Tensor, nn
 
-from ptsl_torchrl.modules.fused_function import fused_applies
-from ptsl_torchrl.modules.ptsl_fused import LayerSlots, fused_grouped_ptsl
-
 __all__ = [
     "PTSLBackbone",
     "Residual",
@@ -419,11 +416,6 @@ class PTSLBackbone(nn.Module):
         residual_previous_projection: include ``xd_{i-1}`` in the residual (authors' code).
         task_dispatch: ``"auto"``, ``"grouped"``, ``"bucketed"`` or ``"gather"`` (module
             docstring); an attribute, so it can be changed after construction.
-        fused: on grouped batches with a row per task or more and ``residual="none"``, run the
-            stack as one autograd function with a hand-written backward
-            (:mod:`ptsl_torchrl.modules.ptsl_fused`: same values and gradients, fewer memory
-            passes) in eager mode; ``False`` keeps the plain autograd ops. An attribute too.
-
     Shapes:
         ``forward(x (*B, I), task_id (*B,)) -> (*B, O)``.
 
@@ -446,7 +438,6 @@ class PTSLBackbone(nn.Module):
         residual: Residual = "none",
         residual_previous_projection: bool = True,
         task_dispatch: TaskDispatch = "auto",
-        fused: bool = True,
     ) -> None:
         super().__init__()
         _check_positive(
@@ -471,9 +462,6 @@ class PTSLBackbone(nn.Module):
         self.residual = residual
         self.residual_previous_projection = bool(residual_previous_projection)
         self.task_dispatch = task_dispatch
-        if not isinstance(fused, bool):
-            raise ValueError(f"fused must be True or False, got {fused!r}")
-        self.fused = fused
 
         d, t = ptsl_dim, num_tasks
         dims = [in_dim] + [hidden_dim] * num_layers + [out_dim]
@@ -510,7 +498,6 @@ class PTSLBackbone(nn.Module):
             self._up_keys.append(up)
             ts_dims.append((ts_in, d if up is not None else n_out))
         self.task_specific = nn.ModuleList(TaskLinear(t, a, b) for a, b in ts_dims)
-        self._fused_layout = self._make_fused_layout()
 
         self.residual_weights: nn.Parameter | None = None
         self.residual_projection: nn.Linear | None = None
@@ -557,42 +544,6 @@ class PTSLBackbone(nn.Module):
             if self.residual_projection is not None:
                 self.residual_projection.weight.zero_()
 
-    def _make_fused_layout(self) -> tuple[LayerSlots, ...]:
-        """Where each layer's tensors sit in :meth:`_fused_params` (see ``ptsl_fused``)."""
-        names = list(self.projections)
-        base = 2 * len(self.shared)
-        tasks = base + len(names)
-        return tuple(
-            LayerSlots(
-                weight=2 * i,
-                bias=2 * i + 1,
-                down=-1 if down is None else base + names.index(down),
-                up=-1 if up is None else base + names.index(up),
-                task_weight=tasks + 2 * i,
-                task_bias=tasks + 2 * i + 1,
-            )
-            for i, (down, up) in enumerate(zip(self._down_keys, self._up_keys, strict=True))
-        )
-
-    def _fused_params(self) -> list[Tensor]:
-        # Read at call time, not cached: TorchRL swaps parameters in (``to_module``, vmap).
-        params: list[Tensor] = []
-        for layer in self.shared:
-            params += [layer.weight, layer.bias]
-        params += [proj.weight for proj in self.projections.values()]
-        for ts in self.task_specific:
-            params += [ts.weight, ts.bias]
-        return params
-
-    def _use_fused(self, dispatch: str, batch: int) -> bool:
-        return (
-            self.fused
-            and dispatch == "grouped"
-            and self.residual == "none"
-            and batch >= self.num_tasks  # every task has a row (the blocks need one)
-            and fused_applies()
-        )
-
     def _projection(self, key: str | None) -> nn.Module | None:
         return None if key is None else self.projections[key]
 
@@ -630,9 +581,6 @@ class PTSLBackbone(nn.Module):
         h = x.reshape(-1, x.shape[-1])  # (B, I)
         ids = task_id.reshape(-1).long()  # (B,)
         dispatch = self._resolve_dispatch()
-        if self._use_fused(dispatch, h.shape[0]):
-            out = fused_grouped_ptsl(h, self._fused_params(), self._fused_layout, self.num_tasks)
-            return out.reshape(*batch_shape, self.out_dim)
         plan = _bucket_plan(ids, self.num_tasks) if dispatch == "bucketed" else None
         xd_prev: Tensor | None = None
         td_prev: Tensor | None = None
@@ -665,68 +613,6 @@ class PTSLBackbone(nn.Module):
             h = torch.relu(y) if i < self.num_layers else y
             xd_prev, td_prev = xd, td
         return h.reshape(*batch_shape, self.out_dim)
-
-    def folds_task_features(self, batch_size: int) -> bool:
-        """Whether :meth:`forward_with_task_features` folds the features into per-task terms.
-
-        True on the fused grouped path (see ``fused``) when layer 0 has a down projection, for
-        a batch of ``batch_size`` rows; elsewhere the method copies the features onto every
-        row and runs :meth:`forward`, which gives the same result at the cost of that copy.
-        """
-        return self._down_keys[0] is not None and self._use_fused(
-            self._resolve_dispatch(), batch_size
-        )
-
-    def forward_with_task_features(
-        self, x: Tensor, task_features: Tensor, task_id: Tensor, *, at: int
-    ) -> Tensor:
-        """:meth:`forward` of an input some of whose columns depend on the task only.
-
-        The input is ``x`` with ``task_features[task_id]`` inserted at column ``at``, e.g.
-        CARE's task encoding ``z`` inside the critic's ``[e ; z ; a]``. The first layer is
-        linear in those columns, so on the fused path their contribution is computed once per
-        task (``T`` rows) instead of once per row (see
-        :func:`~ptsl_torchrl.modules.ptsl_fused.fused_grouped_ptsl`); the result equals
-        ``forward`` of the full input, values and gradients.
-
-        Args:
-            x: ``(*B, in_dim - d_z)``, the other columns.
-            task_features: ``(T, d_z)``, one row per task.
-            task_id: ``(*B,)`` integer ids in ``[0, T)``.
-            at: column of the full input where the features start, ``0 <= at <= in_dim - d_z``.
-
-        Returns:
-            ``(*B, out_dim)``.
-        """
-        if task_features.dim() != 2 or task_features.shape[0] != self.num_tasks:
-            raise ValueError(
-                f"task_features must be (num_tasks={self.num_tasks}, d_z), got "
-                f"{tuple(task_features.shape)}"
-            )
-        width = task_features.shape[-1]
-        if x.shape[-1] + width != self.in_dim:
-            raise ValueError(
-                f"x has {x.shape[-1]} columns and task_features {width}: together they must "
-                f"make in_dim={self.in_dim}"
-            )
-        if isinstance(at, bool) or not isinstance(at, int) or not 0 <= at <= x.shape[-1]:
-            raise ValueError(f"at must be an integer in [0, {x.shape[-1]}], got {at!r}")
-        batch_shape = x.shape[:-1]
-        if task_id.shape != batch_shape:
-            raise ValueError(
-                f"task_id must have the batch shape of x, {tuple(batch_shape)}; "
-                f"got {tuple(task_id.shape)}"
-            )
-        h = x.reshape(-1, x.shape[-1])
-        if self.folds_task_features(h.shape[0]):
-            out = fused_grouped_ptsl(
-                h, self._fused_params(), self._fused_layout, self.num_tasks, task_features, at
-            )
-            return out.reshape(*batch_shape, self.out_dim)
-        # Elsewhere (the networks only call this where it folds) each row gets its copy.
-        rows = task_features.index_select(0, task_id.reshape(-1).long())
-        full = torch.cat([h[:, :at], rows, h[:, at:]], dim=-1)
-        return self(full.reshape(*batch_shape, self.in_dim), task_id)
 
     def shared_trunk(self, x: Tensor) -> Tensor:
         """The shared layers alone (what the network computes at init), ``(*B, I) -> (*B, O)``."""
