@@ -351,10 +351,9 @@ class MetaWorldEnv(GymWrapper):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         # One vector-env step written straight into a TensorDict. GymWrapper's generic path
-        # (spec-driven action / observation / reward encoding, done reading, info-dict readers,
-        # a validated TensorDict build) costs more per step than this whole method; every value
-        # below already has the dtype of its spec, and the [T, 1] shape TorchRL expects for
-        # reward and done flags.
+        # (spec-driven action / observation / reward encoding, done reading, info-dict readers)
+        # costs more per step than this whole method; every value below already has the dtype
+        # of its spec, and the [T, 1] shape TorchRL expects for reward and done flags.
         if self.wrapper_frame_skip != 1:  # never set by make_metaworld_env
             return super()._step(tensordict)
         action = tensordict.get(keys.ACTION).detach().cpu().numpy()
@@ -369,25 +368,7 @@ class MetaWorldEnv(GymWrapper):
             keys.TRUNCATED: truncated,
             keys.SUCCESS: _success_flags(info),
         }
-        if self.device.type == "cpu":
-            # The vector env returns fresh arrays every step, so sharing their memory is safe.
-            return TensorDict._new_unsafe(
-                source, batch_size=self.batch_size, device=self.device, nested=False
-            )
-        return TensorDict._new_unsafe(source, batch_size=self.batch_size, nested=False).to(
-            self.device
-        )
-
-    @classmethod
-    def _complete_done(cls, done_spec: Composite, data: TensorDictBase) -> TensorDictBase:
-        # ``_step`` writes all three done flags at their final shape, so TorchRL's generic
-        # completion (a walk over the done spec, run at every step) has nothing to do then.
-        shape = (*data.shape, 1)
-        for key in (keys.DONE, keys.TERMINATED, keys.TRUNCATED):
-            value = data.get(key, None)
-            if value is None or value.shape != shape:
-                return super()._complete_done(done_spec, data)
-        return data
+        return TensorDict(source, batch_size=self.batch_size, device=self.device)
 
     def get_goal_state(self) -> list[dict[str, Any]]:
         """Goal-schedule state of every sub-env (for checkpoints)."""
