@@ -29,7 +29,7 @@ TRAIN_SECONDS=${TRAIN_SECONDS:-300}
 ENV_STRATEGY=${ENV_STRATEGY:-async}
 COMPILE=${COMPILE:-true}
 BENCH_ARGS=${BENCH_ARGS:---quick --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
-MODULE_ARGS=${MODULE_ARGS:---quick --no-gather --split-batch 50}
+MODULE_ARGS=${MODULE_ARGS:---quick --split-batch 50}
 PY=${PY:-python3}
 mkdir -p "$OUT"
 start=$(date +%s)

@@ -5,9 +5,9 @@ networks on ``(observation, action, task_id)``, summed and back-propagated, at t
 size (1280). The two Q networks run as SACLoss runs its twin critics, one ``torch.vmap`` call
 over their stacked parameters; ``--critics separate`` calls them one after the other instead
 (each network then pays its per-call cost on its own). Ids are task-balanced (the
-``grouped_task_ids`` layout) and run inside ``task_grouped()``, as the training recipe does.
-PTSL architectures are also timed on random ids (the ``bucketed`` path) and with the authors'
-per-sample weight gather (``gather``).
+``grouped_task_ids`` layout, which the per-task layers detect and run as one batched matmul
+over the tasks), as a task-balanced replay sample is. PTSL architectures are also timed on
+random ids (the ``bucketed`` path).
 
 Rounds interleave all configurations (every other round in reverse order) so that machine
 noise hits them alike and none always runs after the same neighbour; the best round of
@@ -58,7 +58,7 @@ import torch
 from tensordict import TensorDict
 
 from ptsl_torchrl.models import make_networks, make_qvalue_nets
-from ptsl_torchrl.modules import grouped_task_ids, set_task_dispatch, task_grouped
+from ptsl_torchrl.modules import grouped_task_ids
 from ptsl_torchrl.modules.task_embeddings import metaworld_task_names
 from ptsl_torchrl.params import ACTION_DIM, PRESETS
 
@@ -135,14 +135,12 @@ def make_step(
 ) -> Callable[[], None]:
     """A closure running one forward + backward of the preset's actor and twin critics.
 
-    ``dispatch``: ``"grouped"``, ``"bucketed"`` or ``"gather"``.
+    ``dispatch``: ``"grouped"`` (task-grouped ids) or ``"bucketed"`` (random ids).
     ``critics``: how the twin critics run (``twin_critics``). ``overrides``: see
     ``preset_networks``.
     """
     preset = PRESETS[name]
-    nets = actor, q1, q2 = tuple(net.to(device) for net in preset_networks(name, overrides))
-    for net in nets:
-        set_task_dispatch(net, "auto" if dispatch == "grouped" else dispatch)
+    actor, q1, q2 = (net.to(device) for net in preset_networks(name, overrides))
     gen = torch.Generator().manual_seed(0)
     obs = torch.randn(batch_size, preset.observation_dim, generator=gen).to(device)
     action = (torch.rand(batch_size, ACTION_DIM, generator=gen) * 2 - 1).to(device)
@@ -156,9 +154,8 @@ def make_step(
     def step() -> None:
         for p in params:
             p.grad = None
-        with task_grouped(dispatch == "grouped"):
-            out = actor(obs, task_id).sum() + twin_q(obs, action, task_id)
-            out.backward()
+        out = actor(obs, task_id).sum() + twin_q(obs, action, task_id)
+        out.backward()
 
     return step
 
@@ -256,7 +253,6 @@ def main() -> None:
     parser.add_argument(
         "--observation", choices=["v1", "v3"], default="v1", help="paper (12-d) or v3 (39-d)"
     )
-    parser.add_argument("--no-gather", action="store_true", help="skip the per-sample gather")
     parser.add_argument(
         "--critics",
         choices=CRITICS,
@@ -313,7 +309,7 @@ def main() -> None:
             name = f"{arch}_{bench.lower()}{suffix}"
             dispatches = ["grouped"]
             if arch in PTSL_ARCHS:
-                dispatches += ["bucketed"] + ([] if args.no_gather else ["gather"])
+                dispatches.append("bucketed")
             for dispatch in dispatches:
                 configs[(bench, arch, dispatch)] = make_step(
                     name, args.batch_size, dispatch, args.critics, device

@@ -3,7 +3,8 @@
 One update is what the training recipe runs per vector-env step (``ptsl_torchrl.update``): the
 critic step, the actor step against the updated critic, the per-task temperature step and the
 soft target update, each with Adam (lr 3e-4), on a task-balanced, task-major batch (1280 by
-default) so that the task-specific layers take their grouped path.
+default), which the task-specific layers detect and run on their grouped path where the task
+count divides the batch (MT50 trains at 1250; at 1280 its batches take the general path).
 
 For every architecture's MT10 and MT50 preset (Meta-World v3 shapes by default) it prints the
 median and the fastest ms/update over the timing rounds, eager and, with ``--compile``,
@@ -88,10 +89,15 @@ def default_presets(state: str) -> list[str]:
     return [f"{fam}_{bench}{STATES[state]}" for fam in FAMILIES for bench in ("mt10", "mt50")]
 
 
-def make_batch(preset: str, batch_size: int, device: torch.device) -> TensorDict:
-    """A random task-balanced, task-major replay batch with the keys the loss reads."""
+def make_batch(
+    preset: str, batch_size: int, device: torch.device, *, grouped: bool = True
+) -> TensorDict:
+    """A random replay batch with the keys the loss reads: task-balanced and task-major, or
+    (``grouped=False``) the same ids shuffled."""
     spec = PRESETS[preset]
     task_id = grouped_task_ids(batch_size, spec.num_tasks, device=device)
+    if not grouped:
+        task_id = task_id[torch.randperm(batch_size, device=device)]
     shape = (batch_size,)
 
     def zeros() -> torch.Tensor:
@@ -144,10 +150,9 @@ def build_case(
         make_sac_optimizers(loss),
         make_target_updater(loss, tau=0.005, tau_encoder=0.05),
         order=order,
-        grouped=grouped,
         compile=mode == "compiled",
     )
-    batch = make_batch(preset, batch_size, device)
+    batch = make_batch(preset, batch_size, device, grouped=grouped)
     return _Case(preset, mode, num_params, update, batch)
 
 
@@ -283,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--no-grouped",
         action="store_true",
-        help="do not declare the batches task-grouped (arbitrary-id path)",
+        help="shuffle the batches' task ids (the per-task layers' general path)",
     )
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

@@ -25,7 +25,6 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 from ptsl_torchrl import keys
 from ptsl_torchrl.envs import make_metaworld_env
-from ptsl_torchrl.modules.ptsl import task_grouped
 
 __all__ = ["GOALS_PER_TASK", "PROTOCOLS", "evaluate", "make_eval_env", "metrics_to_log"]
 
@@ -95,8 +94,7 @@ def evaluate(
     num_tasks = env.batch_size.numel()
     success = torch.zeros(num_tasks)
     returns = torch.zeros(num_tasks)
-    # Acting batches are [T] with task ids 0..T-1: grouped by task, one sample per task.
-    with set_exploration_type(ExplorationType.DETERMINISTIC), task_grouped():
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             td: TensorDictBase = env.rollout(
                 max_episode_steps, policy, break_when_any_done=False, auto_cast_to_device=True

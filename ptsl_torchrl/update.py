@@ -22,7 +22,6 @@ from torch import nn
 from torch.optim import Adam, Optimizer
 from torchrl.objectives import SoftUpdate
 
-from ptsl_torchrl.modules import task_grouped
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 
 __all__ = ["ORDERS", "SACOptimizers", "make_sac_optimizers", "make_sac_update"]
@@ -133,7 +132,6 @@ def make_sac_update(
     target_updater: SoftUpdate,
     *,
     order: UpdateOrder = "sequential",
-    grouped: bool = False,
     compile: bool = False,
     compile_mode: str | None = None,
 ) -> Callable[[TensorDictBase], TensorDictBase]:
@@ -147,9 +145,6 @@ def make_sac_update(
     Keyword Args:
         order: ``"sequential"`` (paper's code: critic step, then actor loss with the new critic,
             then α) or ``"joint"`` (one backward of the summed losses).
-        grouped: the batches are task-balanced and task-major (as a ``"task_balanced"`` replay
-            sample is); the task-specific layers then take their one-matmul-per-layer path
-            (:func:`ptsl_torchrl.modules.task_grouped`). Wrong if the batches are not.
         compile: wrap the update in ``torch.compile`` (worth it on a GPU; slower on small CPUs).
         compile_mode: ``mode`` passed to ``torch.compile``.
 
@@ -213,13 +208,4 @@ def make_sac_update(
     step = sequential if order == "sequential" else joint
     if compile:
         step = torch.compile(step, mode=compile_mode)
-    if not grouped:
-        return step
-
-    def update(batch: TensorDictBase) -> TensorDictBase:
-        # Set outside the compiled function: the task layers read the flag when they run, and
-        # under compile it becomes a guard.
-        with task_grouped():
-            return step(batch)
-
-    return update
+    return step

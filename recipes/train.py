@@ -27,7 +27,6 @@ from ptsl_torchrl.config import ConfigError, validate_config
 from ptsl_torchrl.data import make_collector, make_replay_buffer
 from ptsl_torchrl.evaluation import default_episodes, evaluate, metrics_to_log
 from ptsl_torchrl.logging import make_loggers
-from ptsl_torchrl.policies import TaskGroupedPolicy
 from ptsl_torchrl.runinfo import run_environment
 from ptsl_torchrl.targets import make_target_updater
 from ptsl_torchrl.update import make_sac_optimizers, make_sac_update
@@ -66,7 +65,6 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         optimizers,
         target_updater,
         order=algo.update_order,
-        grouped=algo.sampler == "task_balanced",
         compile=algo.compile,
     )
 
@@ -131,7 +129,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     done_steps = counters["env_steps"]
     collector = make_collector(
         train_env,
-        TaskGroupedPolicy(actor),
+        actor,
         frames_per_batch=num_tasks * steps_per_batch,
         total_frames=num_tasks * (cfg.total_steps - done_steps),
         init_random_frames=num_tasks * max(0, algo.init_random_steps - done_steps),

@@ -52,7 +52,7 @@ def test_collect_benchmark_runs(monkeypatch):
 def test_vmapped_twin_critics_match_two_separate_calls(preset):
     """The benchmark's vmapped critics compute what two calls do: outputs and gradients."""
     module = _load("module_throughput")
-    from ptsl_torchrl.modules import grouped_task_ids, task_grouped
+    from ptsl_torchrl.modules import grouped_task_ids
     from ptsl_torchrl.params import ACTION_DIM, PRESETS
 
     torch.manual_seed(0)
@@ -67,8 +67,7 @@ def test_vmapped_twin_critics_match_two_separate_calls(preset):
     results = {}
     for critics in module.CRITICS:
         twin_q, leaves = module.twin_critics(q1, q2, critics)
-        with task_grouped():
-            out = twin_q(obs, action, task_id)
+        out = twin_q(obs, action, task_id)
         out.backward()
         results[critics] = (out.detach(), leaves)
     (vmapped, stacked), (separate, own) = results["vmap"], results["separate"]

@@ -23,7 +23,7 @@ from ptsl_torchrl.models import (
     make_networks,
     make_qvalue_nets,
 )
-from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids, task_grouped
+from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids
 from ptsl_torchrl.modules.task_embeddings import metaworld_task_names
 
 T = 10
@@ -71,6 +71,7 @@ def _sac_batch(batch_size: int, *, grouped: bool) -> TensorDict:
     nxt["reward"] = torch.randn(batch_size, 1)
     nxt["done"] = torch.zeros(batch_size, 1, dtype=torch.bool)
     nxt["terminated"] = torch.zeros(batch_size, 1, dtype=torch.bool)
+    nxt["truncated"] = torch.zeros(batch_size, 1, dtype=torch.bool)
     td[ACTION] = torch.rand(batch_size, 4) * 2 - 1
     td["next"] = nxt
     return td
@@ -138,8 +139,7 @@ def test_log_std_mapping():
 def test_runs_inside_sac_loss(arch, grouped):
     actor, qvalue = _build(arch)
     loss = SACLoss(actor, make_qvalue_nets(qvalue), loss_function="l2")
-    with task_grouped(grouped):
-        out = loss(_sac_batch(20, grouped=grouped))
+    out = loss(_sac_batch(20, grouped=grouped))
     total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
     assert torch.isfinite(total)
     total.backward()
@@ -264,13 +264,87 @@ def test_networks_compile(arch):
         arch=arch, num_tasks=T, observation_dim=OBS, action_dim=4, task_names=NAMES, **SMALL[arch]
     )
     obs, action = torch.randn(2 * T, OBS), torch.rand(2 * T, 4)
-    task_id = grouped_task_ids(2 * T, T)
-    for grouped in (False, True):
-        with task_grouped(grouped):
-            got_a = torch.compile(actor, fullgraph=True)(obs, task_id)
-            got_q = torch.compile(q, fullgraph=True)(obs, action, task_id)
-            torch.testing.assert_close(got_a, actor(obs, task_id), rtol=1e-5, atol=1e-5)
-            torch.testing.assert_close(got_q, q(obs, action, task_id), rtol=1e-5, atol=1e-5)
+    compiled_a = torch.compile(actor, fullgraph=True)
+    compiled_q = torch.compile(q, fullgraph=True)
+    grouped = grouped_task_ids(2 * T, T)
+    # One compiled graph serves both layouts: the grouped check is part of it (torch.cond).
+    for task_id in (grouped, grouped[torch.randperm(2 * T)]):
+        got_a = compiled_a(obs, task_id)
+        got_q = compiled_q(obs, action, task_id)
+        torch.testing.assert_close(got_a, actor(obs, task_id), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(got_q, q(obs, action, task_id), rtol=1e-5, atol=1e-5)
+
+
+def _wake(module: nn.Module) -> None:
+    """Give the zero-initialised PTSL projections values, so that task branches contribute."""
+    with torch.no_grad():
+        for name, p in module.named_parameters():
+            if "projections" in name:
+                p.normal_(0.0, 0.3)
+
+
+@pytest.mark.parametrize("arch", ["care_ptsl", "ptsl", "care"])
+def test_shuffled_batches_get_the_per_row_values(arch):
+    """A batch whose ids are not task-grouped takes the general path, with the right values.
+
+    The rows of a task-balanced 260-row batch (26 per task), shuffled: each Q value equals
+    the network's value for that row alone, and the unshuffled batch's (grouped path) row.
+    """
+    _, qvalue = _build(arch)
+    qvalue.double()  # float64: differences of arithmetic order stay far below the tolerance
+    _wake(qvalue)
+    td = _batch((260,), grouped=True)
+    td[ACTION] = torch.rand(260, 4) * 2 - 1
+    td = td.apply(lambda t: t.double() if t.is_floating_point() else t)
+    perm = torch.randperm(260)
+    with torch.no_grad():
+        grouped = qvalue(td.clone())[STATE_ACTION_VALUE]
+        shuffled = qvalue(td[perm].clone())[STATE_ACTION_VALUE]
+        alone = torch.cat([qvalue(td[i : i + 1].clone())[STATE_ACTION_VALUE] for i in perm])
+    torch.testing.assert_close(shuffled, alone)
+    torch.testing.assert_close(shuffled, grouped[perm])
+
+
+@pytest.mark.slow
+# Tracing runs through torch's and tensordict's own code paths that warn (torch.jit deprecations,
+# autograd.Function instances, .grad probes of non-leaf tensors, lock_() under compile); under
+# warnings-as-errors dynamo turns each into an internal error.
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_compiled_update_matches_eager():
+    """The full CARE+PTSL SAC update under torch.compile, on grouped and shuffled batches."""
+    from ptsl_torchrl.objectives import MultiTaskSACLoss
+    from ptsl_torchrl.targets import make_target_updater
+    from ptsl_torchrl.update import make_sac_optimizers, make_sac_update
+
+    torch._dynamo.reset()
+    torch.manual_seed(3)
+    grouped = _sac_batch(2 * T, grouped=True)
+    shuffled = grouped[torch.randperm(2 * T)].clone()
+    results = []
+    for compile in (False, True):
+        actor, qvalue = _build("care_ptsl")
+        _wake(actor)
+        _wake(qvalue)
+        loss = MultiTaskSACLoss(actor, make_qvalue_nets(qvalue), num_tasks=T)
+        update = make_sac_update(
+            loss,
+            make_sac_optimizers(loss),
+            make_target_updater(loss, tau=0.005, tau_encoder=0.05),
+            compile=compile,
+        )
+        torch.manual_seed(9)
+        metrics = [update(batch) for batch in (grouped, shuffled, grouped)]
+        params = torch.cat([p.detach().flatten() for p in loss.parameters()])
+        results.append((metrics, params))
+    (eager, eager_params), (compiled, compiled_params) = results
+    # Each update's losses are computed from the parameters the previous ones left.
+    for m_eager, m_compiled in zip(eager, compiled, strict=True):
+        for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+            torch.testing.assert_close(m_compiled[key], m_eager[key], rtol=1e-4, atol=1e-5)
+    # Adam moves a parameter by about lr = 3e-4 whatever its gradient's size, so a gradient at
+    # rounding level (a few of the 250k) can step either way: up to 3 steps apart.
+    torch.testing.assert_close(compiled_params, eager_params, rtol=1e-4, atol=3 * 3.5e-4)
 
 
 if __name__ == "__main__":

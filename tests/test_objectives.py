@@ -500,20 +500,6 @@ def test_optimizer_state_round_trip() -> None:
     assert fresh.alpha.state_dict()["state"][0]["step"] == 1
 
 
-def test_grouped_update_sets_the_task_grouping_flag() -> None:
-    from ptsl_torchrl.modules.ptsl import task_grouping_enabled
-
-    seen = []
-    loss = _make_loss()
-    task_net = next(m for m in loss.actor_network.modules() if isinstance(m, _TaskMLP))
-    task_net.register_forward_pre_hook(lambda *_: seen.append(task_grouping_enabled()))
-    optimizers = make_sac_optimizers(loss)
-    update = make_sac_update(loss, optimizers, SoftUpdate(loss, tau=0.005), grouped=True)
-    update(_batch(BALANCED))  # task-major: 0, 0, 1, 1, 2, 2
-    assert seen and all(seen)
-    assert not task_grouping_enabled()
-
-
 @pytest.mark.slow
 # Tracing runs through torch's and tensordict's own code paths that warn (torch.jit deprecations,
 # autograd.Function instances, .grad probes of non-leaf tensors, lock_() under compile); under
@@ -572,7 +558,6 @@ def test_update_runs_on_every_architecture(arch: str) -> None:
         loss,
         make_sac_optimizers(loss),
         make_target_updater(loss, tau=0.005, tau_encoder=0.05),
-        grouped=True,
     )
     task_id = grouped_task_ids(40, num_tasks)[:36]  # task-major, tasks 0-8 only
     batch = TensorDict(

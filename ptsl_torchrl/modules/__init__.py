@@ -6,41 +6,29 @@ shared MLP of MT-SAC (:class:`SharedMLP`). ``ptsl_torchrl.models`` wraps them by
 
 Per-task weights and task-grouped batches
 -----------------------------------------
-PTSL's task-specific layers pick each row's weights by task id. How depends on the batch:
-
-* **grouped** (task-major, per-task counts as equal as possible, :func:`grouped_task_ids`):
-  one batched matmul over the ``T`` task weights. A task-balanced replay sample and an acting
-  batch with one env per task (ids ``0..T-1``) are grouped;
-* **arbitrary ids**: rows are bucketed per task with static shapes, multiplied chunk by chunk
-  and put back in order; no ``(B, d_in, d_out)`` weight tensor is built.
-
-A caller declares a grouped batch with the :func:`task_grouped` context manager::
-
-    with task_grouped():
-        loss_td = loss_module(task_balanced_batch)
-
-Modules read the flag when they run (``task_dispatch="auto"``, the default); it works under
-``torch.vmap`` (SACLoss's twin critics) and ``torch.compile`` (the flag becomes a guard).
-:func:`set_task_dispatch` fixes a mode on a module tree instead, e.g. for a policy that runs in
-another process. The ids of a batch declared grouped are not read; :func:`is_task_grouped`
-checks the layout eagerly when debugging.
+PTSL's task-specific layers and CARE's mixture pick each row's weights by task id. Every call
+checks the ids (:func:`by_task_layout`): a **task-grouped** batch (task-major with ``B / T`` rows
+of every task, :func:`grouped_task_ids`; a task-balanced replay sample, or an acting batch with
+one env per task) runs one batched matmul over the tasks; **any other** batch takes an index
+path (per-task buckets with static shapes for PTSL, a row gather of the ``T`` task rows for
+CARE) that never builds a ``(B, d_in, d_out)`` weight tensor. Both give the same values, so no
+caller declares anything. The check works under ``torch.vmap`` over parameters (SACLoss's twin
+critics) and under ``torch.compile`` (``torch.cond``, one graph for both paths).
 """
 
 from __future__ import annotations
 
 from ptsl_torchrl.modules.care import CAREEncoder, CARETaskEncoder
 from ptsl_torchrl.modules.heads import MultiHeadMLP
-from ptsl_torchrl.modules.layers import BatchedLinear, make_mlp
-from ptsl_torchrl.modules.mlp import SharedMLP, TaskOneHot
-from ptsl_torchrl.modules.ptsl import (
-    PTSLBackbone,
-    TaskLinear,
+from ptsl_torchrl.modules.layers import (
+    BatchedLinear,
+    by_task_layout,
     grouped_task_ids,
     is_task_grouped,
-    set_task_dispatch,
-    task_grouped,
-    task_grouping_enabled,
+    make_mlp,
 )
+from ptsl_torchrl.modules.mlp import SharedMLP, TaskOneHot
+from ptsl_torchrl.modules.ptsl import PTSLBackbone, TaskLinear
 from ptsl_torchrl.modules.softmod import (
     LearnedTaskEncoder,
     SoftModActor,
@@ -62,12 +50,10 @@ __all__ = [
     "SoftModularizedMLP",
     "TaskLinear",
     "TaskOneHot",
+    "by_task_layout",
     "grouped_task_ids",
     "is_task_grouped",
     "load_task_embeddings",
     "make_mlp",
     "metaworld_task_names",
-    "set_task_dispatch",
-    "task_grouped",
-    "task_grouping_enabled",
 ]

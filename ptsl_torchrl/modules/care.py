@@ -18,12 +18,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ptsl_torchrl.modules.layers import BatchedLinear, check_positive, make_mlp, xavier_init_
-from ptsl_torchrl.modules.ptsl import (
-    TASK_DISPATCHES,
-    TaskDispatch,
-    _check_choice,
-    task_grouping_enabled,
+from ptsl_torchrl.modules.layers import (
+    BatchedLinear,
+    by_task_layout,
+    check_positive,
+    make_mlp,
+    xavier_init_,
 )
 
 __all__ = ["CAREEncoder", "CARETaskEncoder"]
@@ -124,16 +124,12 @@ class CAREEncoder(nn.Module):
         detach_task_encoding_in_attention: see above.
         detach_task_encoding: see above.
         detach_state_encoding: see above.
-        task_dispatch: how each row gets its task's table row (attention weights, mixed
-            bias, ``z``). ``"grouped"``: the batch has the task-major layout of
-            :func:`~ptsl_torchrl.modules.grouped_task_ids`, each task's block of rows runs
-            on its own (attention-scaled) first expert layer and the ``T`` table rows broadcast
-            over the blocks (ids not read; where ``T`` does not divide the batch, only the
-            fused function does this, the autograd ops gather by id); ``"bucketed"`` /
-            ``"gather"``: a row gather by id.
-            ``"auto"`` (default): grouped inside a :func:`~ptsl_torchrl.modules.task_grouped`
-            block, gather outside. An attribute, so
-            :func:`~ptsl_torchrl.modules.set_task_dispatch` changes it too.
+
+    The mixture runs one of two ways, picked from each batch's ids
+    (:func:`~ptsl_torchrl.modules.layers.by_task_layout`), with the same values: on a
+    task-grouped batch each task's block of rows goes through its own attention-scaled first
+    expert layer (one batched matmul over tasks); on any other batch each row gathers its task's
+    attention weights and mixed bias from the ``T`` table rows.
 
     Attributes:
         task_encoder: :class:`CARETaskEncoder` (language projection + MLP); the paper's parameter
@@ -158,10 +154,8 @@ class CAREEncoder(nn.Module):
         detach_task_encoding_in_attention: bool = False,
         detach_task_encoding: bool = False,
         detach_state_encoding: bool = False,
-        task_dispatch: TaskDispatch = "auto",
     ) -> None:
         super().__init__()
-        _check_choice("task_dispatch", task_dispatch, TASK_DISPATCHES)
         check_positive(
             obs_dim=obs_dim,
             num_experts=num_experts,
@@ -177,7 +171,6 @@ class CAREEncoder(nn.Module):
         self.detach_task_encoding_in_attention = bool(detach_task_encoding_in_attention)
         self.detach_task_encoding = bool(detach_task_encoding)
         self.detach_state_encoding = bool(detach_state_encoding)
-        self.task_dispatch = task_dispatch
 
         self.task_encoder = CARETaskEncoder(task_embeddings, task_encoding_dim, hidden_dim)
         # All experts read the same state: layer 1 is one matmul against the K stacked weights.
@@ -199,7 +192,8 @@ class CAREEncoder(nn.Module):
         Returns:
             ``(*B, K)``, non-negative, summing to 1 over the last axis.
         """
-        return self._weights_and_encoding(task_id)[0]
+        w_all, _ = self._task_tables()
+        return _rows(w_all, task_id)
 
     def _task_tables(self) -> tuple[Tensor, Tensor]:
         """Attention weights ``(T, K)`` and task encodings ``(T, d)`` of every task."""
@@ -211,76 +205,36 @@ class CAREEncoder(nn.Module):
         w_all = torch.softmax(self.attention(z_att), dim=-1)  # (T, K)
         return w_all, z_all
 
-    def _weights_and_encoding(self, task_id: Tensor) -> tuple[Tensor, Tensor]:
-        w_all, z_all = self._task_tables()
-        return self._rows(w_all, task_id), self._rows(z_all, task_id)  # (*B, K), (*B, d)
-
-    def _is_grouped(self, task_id: Tensor) -> bool:
-        """Whether rows take the grouped layout (see ``task_dispatch``), a row per task or more."""
-        dispatch = self.task_dispatch
-        if dispatch == "auto":
-            dispatch = "grouped" if task_grouping_enabled() else "gather"
-        return dispatch == "grouped" and task_id.numel() >= self.num_tasks
-
-    def _grouped_size(self, task_id: Tensor) -> tuple[int, int] | None:
-        """``(T, B / T)`` if rows take the grouped layout with equal counts, else None."""
-        per_task, extra = divmod(task_id.numel(), self.num_tasks)
-        if extra == 0 and self._is_grouped(task_id):
-            return self.num_tasks, per_task
-        return None
-
-    def _rows(self, table: Tensor, task_id: Tensor) -> Tensor:
-        """``table[task_id]``, ``(T, n) -> (*B, n)``."""
-        num_tasks, n = table.shape
-        grouped = self._grouped_size(task_id)
-        if grouped is not None:
-            per_task = grouped[1]
-            # Task-major with equal counts: repeat each task's row. Unlike a gather, whose
-            # backward scatters B rows back into the table, the backward is a sum over each
-            # task's block.
-            rows = table[:, None, :].expand(num_tasks, per_task, n)
-            return rows.reshape(*task_id.shape, n)
-        # index_select rather than advanced indexing: its backward is an index_add, several
-        # times faster on CPU than the accumulating index_put of ``table[task_id]``.
-        return table.index_select(0, task_id.reshape(-1)).reshape(*task_id.shape, n)
-
-    def _grouped_state_encoding(self, observation: Tensor, w_all: Tensor, per_task: int) -> Tensor:
-        """``e`` ``(T, P, f)`` of a task-major batch with ``P`` rows per task (autograd ops)."""
-        out = self.expert_out
-        # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k:
-        # the weighted sum over experts happens inside one (K h -> f) matmul, with no per-expert
-        # outputs to permute and reduce, and the bias term depends on the task only, so it is
-        # mixed on the T table rows.
-        e_bias_all = w_all @ out.bias  # (T, f)
+    def _grouped_state_encoding(
+        self, observation: Tensor, task_id: Tensor, table: Tensor
+    ) -> Tensor:
+        """``e`` ``(B, f)`` of a task-grouped batch (ids not read); ``table`` is ``[w ; e_bias]``
+        of every task, ``(T, K + f)``."""
+        w_all, e_bias_all = table.split([self.num_experts, self.feature_dim], dim=-1)
         # Each task's block of P rows is one matmul against its own weights, and the task rows
-        # broadcast over the block (no (B, K + f + d) row table, and each backward is a sum
-        # over the block, not a scatter of B rows). Softmax weights are positive, so
+        # broadcast over the block (no (B, K + f) row table, and each backward is a sum over
+        # the block, not a scatter of B rows). Softmax weights are positive, so
         # w_k ReLU(s W_k + b_k) = ReLU(s w_k W_k + w_k b_k): the weights scale the T copies of
         # the small first expert layer instead of the (B, K h) hidden activations, which saves
         # that pass and two in the backward.
+        num_tasks = self.num_tasks
         inp = self.expert_in
         scale = w_all[:, None, :, None]  # (T, 1, K, 1)
         w_in = (inp.weight.transpose(0, 1)[None] * scale).flatten(-2)  # (T, obs, K h)
         b_in = (inp.bias[None, None] * scale).flatten(-2)  # (T, 1, K h)
-        obs = observation.reshape(self.num_tasks, per_task, self.obs_dim)
+        obs = observation.reshape(num_tasks, observation.shape[0] // num_tasks, self.obs_dim)
         hw = torch.relu(torch.baddbmm(b_in, obs, w_in))  # (T, P, K h) = [w_k h_k]_k
-        return hw @ out.weight.flatten(0, 1) + e_bias_all[:, None]  # (T, P, f)
+        e = hw @ self.expert_out.weight.flatten(0, 1) + e_bias_all[:, None]  # (T, P, f)
+        return e.reshape(-1, self.feature_dim)
 
-    def _gathered(
-        self, observation: Tensor, task_id: Tensor, w_all: Tensor, z_all: Tensor | None = None
-    ) -> Tensor | tuple[Tensor, Tensor]:
-        """``e`` ``(*B, f)`` of any batch (autograd ops), with each row's ``z`` if ``z_all``."""
-        # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k
-        # (see _grouped_state_encoding); one gather picks each row's weights, mixed bias and z.
-        out = self.expert_out
-        e_bias_all = w_all @ out.bias  # (T, f)
-        parts = [w_all, e_bias_all] if z_all is None else [w_all, e_bias_all, z_all]
-        sizes = [part.shape[-1] for part in parts]
-        w, e_bias, *z = self._rows(torch.cat(parts, dim=-1), task_id).split(sizes, dim=-1)
-        h = torch.relu(self.expert_in.forward_shared(observation))  # (*B, K, h)
-        hw = (h * w.unsqueeze(-1)).flatten(-2)  # (*B, K h)
-        e = hw @ out.weight.flatten(0, 1) + e_bias  # (*B, f)
-        return e if z_all is None else (e, z[0])
+    def _gathered_state_encoding(
+        self, observation: Tensor, task_id: Tensor, table: Tensor
+    ) -> Tensor:
+        """``e`` ``(B, f)`` of any batch: one gather picks each row's weights and mixed bias."""
+        w, e_bias = _rows(table, task_id).split([self.num_experts, self.feature_dim], dim=-1)
+        h = torch.relu(self.expert_in.forward_shared(observation))  # (B, K, h)
+        hw = (h * w.unsqueeze(-1)).flatten(-2)  # (B, K h)
+        return hw @ self.expert_out.weight.flatten(0, 1) + e_bias  # (B, f)
 
     def forward(self, observation: Tensor, task_id: Tensor) -> Tensor:
         """Encode the state of each row with its task's mixture of experts.
@@ -292,19 +246,32 @@ class CAREEncoder(nn.Module):
         Returns:
             ``(*B, feature_dim + task_encoding_dim)``: ``[e ; z]``.
         """
-        f, d = self.feature_dim, self.task_encoding_dim
+        ids = task_id.reshape(-1)
         w_all, z_all = self._task_tables()
-        grouped = self._grouped_size(task_id)
-        if grouped is not None:
-            num_tasks, per_task = grouped
-            e = self._grouped_state_encoding(observation, w_all, per_task)  # (T, P, f)
-            z = z_all[:, None].expand(num_tasks, per_task, d)
-        else:
-            e, z = self._gathered(observation, task_id, w_all, z_all)
+        # e = Σ_k w_k (h_k W_k + b_k) = [w_1 h_1, ..., w_K h_K] [W_1; ...; W_K] + Σ_k w_k b_k:
+        # the weighted sum over experts happens inside one (K h -> f) matmul, with no per-expert
+        # outputs to permute and reduce, and the bias term depends on the task only, so it is
+        # mixed on the T table rows.
+        e_bias_all = w_all @ self.expert_out.bias  # (T, f)
+        # One operand for both tables: the gradient that comes back for it is one dense tensor.
+        table = torch.cat([w_all, e_bias_all], dim=-1)  # (T, K + f)
+        e = by_task_layout(
+            ids,
+            self.num_tasks,
+            self._grouped_state_encoding,
+            self._gathered_state_encoding,
+            (observation.reshape(-1, self.obs_dim), ids, table),
+        )
         if self.detach_state_encoding:
             e = e.detach()
-        if self.detach_task_encoding:
-            # z was detached in the table, but the gather is shared with e's weights: detach
-            # the slice too, so that the output carries no grad_fn when e is detached as well.
-            z = z.detach()
-        return torch.cat([e, z], dim=-1).view(*task_id.shape, f + d)
+        z = _rows(z_all, ids)  # detached in the table if detach_task_encoding
+        out = torch.cat([e, z], dim=-1)
+        return out.view(*task_id.shape, self.out_features)
+
+
+def _rows(table: Tensor, task_id: Tensor) -> Tensor:
+    """``table[task_id]``, ``(T, n) -> (*B, n)``."""
+    # index_select rather than advanced indexing: its backward is an index_add, several times
+    # faster on CPU than the accumulating index_put of ``table[task_id]``.
+    rows = table.index_select(0, task_id.reshape(-1))
+    return rows.reshape(*task_id.shape, table.shape[-1])

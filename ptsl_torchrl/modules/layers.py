@@ -4,16 +4,120 @@
 layout used by CARE's experts, Soft Modularization's modules and the per-task output heads. It
 never copies a weight per sample: a shared input goes through one matmul against all members at
 once, and a per-member input goes through one batched matmul over the member axis.
+
+Task-grouped batches
+--------------------
+A batch of ``B`` rows is *task-grouped* when its task ids, read in row-major order, are
+task-major with ``B / T`` rows of every task (:func:`grouped_task_ids`): a task-balanced replay
+sample, or an acting batch of one env per task (ids ``0..T-1``). Per-task computations then
+reshape the rows to ``(T, B / T, ·)`` and run one batched matmul over the tasks.
+:func:`by_task_layout` decides this *from the ids themselves*, at every call: a batch that is
+not grouped (shuffled, unbalanced, any other order) takes the general path and gets the same
+values. In eager mode the check is one comparison of the ids and one host read of its result;
+under ``torch.compile`` both paths are traced and ``torch.cond`` picks one at run time, so the
+check neither breaks the graph nor recompiles. The ids must not be ``vmap``-ped over (SACLoss
+vmaps its critics over their parameters only).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["BatchedLinear", "check_positive", "make_mlp", "xavier_init_"]
+__all__ = [
+    "BatchedLinear",
+    "by_task_layout",
+    "check_positive",
+    "grouped_task_ids",
+    "is_task_grouped",
+    "make_mlp",
+    "xavier_init_",
+]
+
+
+def grouped_task_ids(
+    batch_size: int, num_tasks: int, *, device: torch.device | str | None = None
+) -> Tensor:
+    """Task-major ids with counts as equal as possible.
+
+    The first ``batch_size % num_tasks`` tasks get ``batch_size // num_tasks + 1`` rows, the
+    other tasks ``batch_size // num_tasks``. When ``num_tasks`` divides ``batch_size`` this is
+    the task-grouped layout (see the module docstring).
+
+    Args:
+        batch_size: ``B``.
+        num_tasks: ``T``.
+        device: device of the result.
+
+    Returns:
+        ``(B,)`` int64 task ids.
+
+    Examples:
+        >>> grouped_task_ids(7, 3)
+        tensor([0, 0, 0, 1, 1, 2, 2])
+    """
+    if batch_size < 0 or num_tasks < 1:
+        raise ValueError(
+            f"batch_size must be >= 0 and num_tasks >= 1, got {batch_size} and {num_tasks}"
+        )
+    per_task, extra = divmod(batch_size, num_tasks)
+    counts = torch.full((num_tasks,), per_task, dtype=torch.long, device=device)
+    counts[:extra] += 1
+    return torch.repeat_interleave(torch.arange(num_tasks, device=device), counts)
+
+
+def is_task_grouped(task_id: Tensor, num_tasks: int) -> Tensor | None:
+    """Whether ``task_id`` is task-grouped: task-major with ``B / T`` rows of every task.
+
+    Args:
+        task_id: ids of any shape, read in flattened (row-major) order.
+        num_tasks: ``T``.
+
+    Returns:
+        ``None`` when the shape alone rules the layout out (``B`` is zero or not a multiple of
+        ``T``), else a 0-d bool tensor on the ids' device (no host synchronisation).
+    """
+    flat = task_id.reshape(-1)
+    batch = flat.shape[0]
+    if batch == 0 or batch % num_tasks != 0:
+        return None
+    tasks = torch.arange(num_tasks, device=flat.device)
+    return (flat.view(num_tasks, batch // num_tasks) == tasks[:, None]).all()
+
+
+def by_task_layout(
+    task_id: Tensor,
+    num_tasks: int,
+    grouped: Callable[..., Tensor],
+    general: Callable[..., Tensor],
+    operands: Sequence[Tensor],
+) -> Tensor:
+    """``grouped(*operands)`` if ``task_id`` is task-grouped, else ``general(*operands)``.
+
+    Both functions must compute the same values on a grouped batch (``grouped`` may assume the
+    layout; ``general`` must be right for any ids) and return one new tensor (not a view of an
+    operand) of the same shape and dtype. See the module docstring for how the check runs in
+    eager mode and under ``torch.compile``.
+
+    Args:
+        task_id: the batch's ids, any shape.
+        num_tasks: ``T``.
+        grouped: the task-grouped path.
+        general: the path for any ids.
+        operands: the tensors both functions take.
+
+    Returns:
+        What the chosen function returns.
+    """
+    flag = is_task_grouped(task_id, num_tasks)
+    if flag is None:
+        return general(*operands)
+    if torch.compiler.is_compiling():
+        return torch.cond(flag, grouped, general, tuple(operands))
+    return grouped(*operands) if bool(flag) else general(*operands)
 
 
 def check_positive(**values: int) -> None:

@@ -19,171 +19,45 @@ this module follows by default, differs from the paper's text in two places (bot
 
 Per-task computation
 --------------------
-The task-specific affine maps are stored as one ``(T, d_in, d_out)`` tensor. Three ways to apply
-them, picked per call (no data-dependent Python branching, so all of them compile and run
-under ``torch.vmap``):
+The task-specific affine maps are stored as one ``(T, d_in, d_out)`` tensor. How they are
+applied is decided from each batch's ids (:func:`~ptsl_torchrl.modules.layers.by_task_layout`),
+once per forward for all layers:
 
-``"grouped"``
-    The batch is task-major with counts as equal as possible: the first ``B mod T`` tasks have
-    ``B // T + 1`` rows and the others ``B // T`` (:func:`grouped_task_ids` builds such ids; a
-    task-balanced replay sample and an acting batch of one env per task, ids ``0..T-1``, are of
-    this form). The task branch is then one batched matmul over the ``T`` weight matrices (two
-    when ``T`` does not divide ``B``). The ids themselves are *not read*: the caller vouches for
-    the layout (:func:`is_task_grouped` checks it, eagerly, for debugging).
-``"bucketed"``
-    Arbitrary ids. Rows are placed into fixed-size per-task buckets (a static number of chunks,
-    at most ``ceil(B / c) + T`` for chunk size ``c``), each chunk is multiplied by its task's
-    weight (one batched matmul over chunks) and the rows are put back in their original order.
-    It never materialises a ``(B, d_in, d_out)`` weight tensor; the extra cost is the padding of
-    each task's bucket to a multiple of ``c`` plus two row gathers per layer.
-``"gather"``
-    The authors' per-sample gather ``W[task_id] -> (B, d_in, d_out)`` then ``bmm``. Exact but
-    slow; kept for comparison and tests.
+* a **task-grouped** batch (task-major, ``B / T`` rows of every task: a task-balanced replay
+  sample, or one env per task when acting) runs every task branch as one batched matmul over
+  ``(T, B / T, ·)``;
+* **any other** batch goes through fixed-size per-task buckets (:func:`_bucket_plan`): rows are
+  placed in their task's bucket, each chunk of a bucket is multiplied by its task's weight (one
+  batched matmul over the chunks) and the rows are put back in order. Shapes are static (at
+  most ``ceil(B / c) + T`` chunks of ``c`` rows) and no ``(B, d_in, d_out)`` weight tensor is
+  built.
 
-A module's ``task_dispatch`` attribute selects one of these, or ``"auto"`` (the default), which
-means ``"grouped"`` inside a :func:`task_grouped` block and ``"bucketed"`` outside it::
-
-    with task_grouped():  # the batch below is task-major and balanced
-        loss = loss_module(balanced_batch)
-
-``task_grouped`` sets a process-wide flag (read when the module runs: under ``torch.compile``
-it becomes a guard, so each setting compiles once). For a policy that runs in another process,
-set the attribute instead with :func:`set_task_dispatch`.
+Both give the values of the per-sample computation ``x_b W_{task_b} + b_{task_b}``.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Iterator
+from collections.abc import Callable
 from typing import Literal, get_args
 
 import torch
 from torch import Tensor, nn
 
+from ptsl_torchrl.modules.layers import by_task_layout
+
 __all__ = [
     "PTSLBackbone",
     "Residual",
-    "TaskDispatch",
     "TaskLinear",
-    "grouped_task_ids",
-    "is_task_grouped",
-    "set_task_dispatch",
-    "task_grouped",
-    "task_grouping_enabled",
     "use_down_projection",
     "use_up_projection",
 ]
 
-#: How a module applies its per-task weights (see the module docstring).
-TaskDispatch = Literal["auto", "grouped", "bucketed", "gather"]
 #: Residual connection between task-specific layers (paper §III-C.3).
 Residual = Literal["none", "sum", "learnable_sum", "learnable_projection"]
 
-TASK_DISPATCHES: tuple[str, ...] = get_args(TaskDispatch)
 RESIDUALS: tuple[str, ...] = get_args(Residual)
-
-
-class _GroupingState:
-    """Holder of the process-wide flag set by :func:`task_grouped`."""
-
-    enabled: bool = False
-
-
-_GROUPING = _GroupingState()
-
-
-@contextlib.contextmanager
-def task_grouped(enabled: bool = True) -> Iterator[None]:
-    """Declare that batches run inside this block are task-grouped.
-
-    Modules whose ``task_dispatch`` is ``"auto"`` use the ``"grouped"`` path inside the block
-    (one batched matmul over tasks) and the ``"bucketed"`` path outside. The flag is
-    process-wide (not per thread); blocks nest and restore the previous value on exit.
-
-    Args:
-        enabled: ``False`` switches grouping off inside an enclosing ``task_grouped()`` block.
-
-    Examples:
-        >>> net = PTSLBackbone(in_dim=12, out_dim=8, num_tasks=10, hidden_dim=32, ptsl_dim=8)
-        >>> with task_grouped():
-        ...     y = net(torch.randn(20, 12), grouped_task_ids(20, 10))
-    """
-    previous = _GROUPING.enabled
-    _GROUPING.enabled = bool(enabled)
-    try:
-        yield
-    finally:
-        _GROUPING.enabled = previous
-
-
-def task_grouping_enabled() -> bool:
-    """Whether the innermost :func:`task_grouped` block (if any) enabled grouping."""
-    return _GROUPING.enabled
-
-
-def set_task_dispatch(module: nn.Module, task_dispatch: TaskDispatch) -> int:
-    """Set ``task_dispatch`` on every submodule of ``module`` that has that attribute.
-
-    Args:
-        module: e.g. an actor, a Q network or a whole loss module.
-        task_dispatch: one of ``"auto"``, ``"grouped"``, ``"bucketed"``, ``"gather"``.
-
-    Returns:
-        The number of submodules changed.
-    """
-    _check_choice("task_dispatch", task_dispatch, TASK_DISPATCHES)
-    changed = 0
-    for sub in module.modules():
-        if hasattr(sub, "task_dispatch"):
-            sub.task_dispatch = task_dispatch
-            changed += 1
-    return changed
-
-
-def grouped_task_ids(
-    batch_size: int, num_tasks: int, *, device: torch.device | str | None = None
-) -> Tensor:
-    """The task-id layout the ``"grouped"`` path assumes.
-
-    Task-major; the first ``batch_size % num_tasks`` tasks get ``batch_size // num_tasks + 1``
-    rows, the other tasks ``batch_size // num_tasks``.
-
-    Args:
-        batch_size: ``B``.
-        num_tasks: ``T``.
-        device: device of the result.
-
-    Returns:
-        ``(B,)`` int64 task ids.
-
-    Examples:
-        >>> grouped_task_ids(7, 3)
-        tensor([0, 0, 0, 1, 1, 2, 2])
-    """
-    if batch_size < 0 or num_tasks < 1:
-        raise ValueError(
-            f"batch_size must be >= 0 and num_tasks >= 1, got {batch_size} and {num_tasks}"
-        )
-    per_task, extra = divmod(batch_size, num_tasks)
-    counts = torch.full((num_tasks,), per_task, dtype=torch.long, device=device)
-    counts[:extra] += 1
-    return torch.repeat_interleave(torch.arange(num_tasks, device=device), counts)
-
-
-def is_task_grouped(task_id: Tensor, num_tasks: int) -> bool:
-    """Check (eagerly, with a host sync) that ``task_id`` has the ``"grouped"`` layout.
-
-    Args:
-        task_id: task ids of any shape; they are read in flattened (row-major) order.
-        num_tasks: ``T``.
-
-    Returns:
-        ``True`` iff ``task_id.flatten()`` equals :func:`grouped_task_ids` of its size.
-    """
-    flat = task_id.reshape(-1)
-    expected = grouped_task_ids(flat.numel(), num_tasks, device=flat.device)
-    return bool(torch.equal(flat.long(), expected))
 
 
 def use_down_projection(in_features: int, ptsl_dim: int, num_tasks: int) -> bool:
@@ -218,11 +92,11 @@ def _check_positive(**values: int) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Bucketed dispatch: a static-shape plan computed once per forward and shared by all layers.
+# The general path: a static-shape bucket plan computed once per forward, shared by all layers.
 
 
 def bucket_chunk_size(batch_size: int, num_tasks: int) -> int:
-    """Chunk size ``c`` of the ``"bucketed"`` path for a batch of ``B`` rows and ``T`` tasks.
+    """Chunk size ``c`` of the bucketed path for a batch of ``B`` rows and ``T`` tasks.
 
     Each task's rows are padded to a multiple of ``c``: at most ``T·(c - 1)`` padding rows and
     ``ceil(B / c) + T`` chunks (weight copies). ``c ≈ B / (4T)`` keeps both small: at most about
@@ -294,8 +168,27 @@ class TaskLinear(nn.Module):
             self.weight.normal_()
             self.bias.zero_()
 
+    def forward(self, x: Tensor, task_id: Tensor) -> Tensor:
+        """Row ``b`` through task ``task_id[b]``'s map (grouped or bucketed, from the ids).
+
+        Args:
+            x: ``(B, d_in)``.
+            task_id: ``(B,)`` integer ids in ``[0, T)``.
+
+        Returns:
+            ``(B, d_out)``.
+        """
+        ids = task_id.long()
+        return by_task_layout(
+            ids,
+            self.num_tasks,
+            lambda x, ids: self.forward_grouped(x),
+            lambda x, ids: self.forward_bucketed(x, _bucket_plan(ids, self.num_tasks)),
+            (x, ids),
+        )
+
     def forward_grouped(self, x: Tensor) -> Tensor:
-        """Rows in the :func:`grouped_task_ids` layout.
+        """Rows of a task-grouped batch (task-major, ``B / T`` rows per task; ids not read).
 
         Args:
             x: ``(B, d_in)``.
@@ -304,27 +197,10 @@ class TaskLinear(nn.Module):
             ``(B, d_out)``.
         """
         t = self.num_tasks
-        per_task, extra = divmod(x.shape[0], t)
-        if extra == 0:
-            y = torch.baddbmm(
-                self.bias[:, None, :], x.reshape(t, per_task, self.in_features), self.weight
-            )  # (T, B/T, d_out)
-            return y.reshape(-1, self.out_features)
-        # The first `extra` tasks have one more row: two batched matmuls, still no copies.
-        head = extra * (per_task + 1)
-        y_head = torch.baddbmm(
-            self.bias[:extra, None, :],
-            x[:head].reshape(extra, per_task + 1, self.in_features),
-            self.weight[:extra],
-        )  # (extra, B/T + 1, d_out)
-        y_tail = torch.baddbmm(
-            self.bias[extra:, None, :],
-            x[head:].reshape(t - extra, per_task, self.in_features),
-            self.weight[extra:],
-        )  # (T - extra, B/T, d_out)
-        return torch.cat(
-            [y_head.reshape(-1, self.out_features), y_tail.reshape(-1, self.out_features)]
-        )
+        y = torch.baddbmm(
+            self.bias[:, None, :], x.reshape(t, x.shape[0] // t, self.in_features), self.weight
+        )  # (T, B/T, d_out)
+        return y.reshape(-1, self.out_features)
 
     def forward_bucketed(self, x: Tensor, plan: tuple[Tensor, Tensor, Tensor, int]) -> Tensor:
         """Arbitrary ids through the padded per-task buckets of ``plan`` (see ``_bucket_plan``).
@@ -346,19 +222,6 @@ class TaskLinear(nn.Module):
             self.weight.index_select(0, chunk_task),
         )  # (M, c, d_out)
         return y.reshape(-1, self.out_features).index_select(0, slot)  # (B, d_out)
-
-    def forward_gather(self, x: Tensor, task_id: Tensor) -> Tensor:
-        """The authors' per-sample gather (materialises ``(B, d_in, d_out)``).
-
-        Args:
-            x: ``(B, d_in)``.
-            task_id: ``(B,)``.
-
-        Returns:
-            ``(B, d_out)``.
-        """
-        w = self.weight[task_id]  # (B, d_in, d_out)
-        return torch.bmm(x[:, None, :], w).squeeze(1) + self.bias[task_id]
 
     def extra_repr(self) -> str:
         return (
@@ -414,8 +277,7 @@ class PTSLBackbone(nn.Module):
         shared_projection: one ``P*_down``/``P*_up`` per network (``True``) or per layer.
         residual: one of ``"none"``, ``"sum"``, ``"learnable_sum"``, ``"learnable_projection"``.
         residual_previous_projection: include ``xd_{i-1}`` in the residual (authors' code).
-        task_dispatch: ``"auto"``, ``"grouped"``, ``"bucketed"`` or ``"gather"`` (module
-            docstring); an attribute, so it can be changed after construction.
+
     Shapes:
         ``forward(x (*B, I), task_id (*B,)) -> (*B, O)``.
 
@@ -437,7 +299,6 @@ class PTSLBackbone(nn.Module):
         shared_projection: bool = True,
         residual: Residual = "none",
         residual_previous_projection: bool = True,
-        task_dispatch: TaskDispatch = "auto",
     ) -> None:
         super().__init__()
         _check_positive(
@@ -449,7 +310,6 @@ class PTSLBackbone(nn.Module):
             ptsl_dim=ptsl_dim,
         )
         _check_choice("residual", residual, RESIDUALS)
-        _check_choice("task_dispatch", task_dispatch, TASK_DISPATCHES)
         if not isinstance(shared_projection, bool):
             raise ValueError(f"shared_projection must be True or False, got {shared_projection!r}")
         self.in_dim = in_dim
@@ -461,7 +321,6 @@ class PTSLBackbone(nn.Module):
         self.shared_projection = shared_projection
         self.residual = residual
         self.residual_previous_projection = bool(residual_previous_projection)
-        self.task_dispatch = task_dispatch
 
         d, t = ptsl_dim, num_tasks
         dims = [in_dim] + [hidden_dim] * num_layers + [out_dim]
@@ -547,11 +406,6 @@ class PTSLBackbone(nn.Module):
     def _projection(self, key: str | None) -> nn.Module | None:
         return None if key is None else self.projections[key]
 
-    def _resolve_dispatch(self) -> str:
-        if self.task_dispatch == "auto":
-            return "grouped" if _GROUPING.enabled else "bucketed"
-        return self.task_dispatch
-
     def _mix(self, xd: Tensor, xd_prev: Tensor, td_prev: Tensor) -> Tensor:
         """Residual input of a task branch (layers ``i >= 1``)."""
         terms = [xd, xd_prev, td_prev] if self.residual_previous_projection else [xd, td_prev]
@@ -580,8 +434,18 @@ class PTSLBackbone(nn.Module):
             )
         h = x.reshape(-1, x.shape[-1])  # (B, I)
         ids = task_id.reshape(-1).long()  # (B,)
-        dispatch = self._resolve_dispatch()
-        plan = _bucket_plan(ids, self.num_tasks) if dispatch == "bucketed" else None
+        out = by_task_layout(ids, self.num_tasks, self._grouped, self._bucketed, (h, ids))
+        return out.reshape(*batch_shape, self.out_dim)
+
+    def _grouped(self, h: Tensor, ids: Tensor) -> Tensor:
+        return self._layers(h, lambda ts, xin: ts.forward_grouped(xin))
+
+    def _bucketed(self, h: Tensor, ids: Tensor) -> Tensor:
+        plan = _bucket_plan(ids, self.num_tasks)
+        return self._layers(h, lambda ts, xin: ts.forward_bucketed(xin, plan))
+
+    def _layers(self, h: Tensor, task_branch: Callable[[TaskLinear, Tensor], Tensor]) -> Tensor:
+        """The ``N + 1`` layers on ``h`` ``(B, I)``, ``task_branch(ts, x)`` applying ``TS^i``."""
         xd_prev: Tensor | None = None
         td_prev: Tensor | None = None
         for i, (shared, ts) in enumerate(zip(self.shared, self.task_specific, strict=True)):
@@ -591,28 +455,12 @@ class PTSLBackbone(nn.Module):
             xin = xd
             if i > 0 and self.residual != "none":
                 xin = self._mix(xd, xd_prev, td_prev)
-            if dispatch == "grouped":
-                td = ts.forward_grouped(xin)
-            elif dispatch == "bucketed":
-                td = ts.forward_bucketed(xin, plan)
-            else:
-                td = ts.forward_gather(xin, ids)
+            td = task_branch(ts, xin)
             # The activation comes after the sum; the task branch itself has none.
-            if up is None:
-                y = shared(h) + td  # (B, n_out)
-            else:
-                # SH(h) + P_up(td) = [h ; td] [W_SH ; P_up]^T + b: one matmul with inner size
-                # n_in + D instead of a second one with inner size D (which runs at a fraction
-                # of the speed of the square layers on CPU BLAS) and an add over (B, H); the
-                # backward is one matmul too, and the concatenations cost less than the add.
-                y = torch.nn.functional.linear(
-                    torch.cat([h, td], dim=-1),
-                    torch.cat([shared.weight, up.weight], dim=1),
-                    shared.bias,
-                )  # (B, n_out)
+            y = shared(h) + (td if up is None else up(td))  # (B, n_out)
             h = torch.relu(y) if i < self.num_layers else y
             xd_prev, td_prev = xd, td
-        return h.reshape(*batch_shape, self.out_dim)
+        return h
 
     def shared_trunk(self, x: Tensor) -> Tensor:
         """The shared layers alone (what the network computes at init), ``(*B, I) -> (*B, O)``."""
@@ -628,5 +476,5 @@ class PTSLBackbone(nn.Module):
             f"in_dim={self.in_dim}, out_dim={self.out_dim}, num_tasks={self.num_tasks}, "
             f"hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
             f"ptsl_dim={self.ptsl_dim}, shared_projection={self.shared_projection}, "
-            f"residual={self.residual!r}, task_dispatch={self.task_dispatch!r}"
+            f"residual={self.residual!r}"
         )

@@ -6,11 +6,7 @@ import pytest
 import torch
 from torch.func import functional_call, stack_module_state
 
-from ptsl_torchrl.modules import (
-    grouped_task_ids,
-    set_task_dispatch,
-    task_grouped,
-)
+from ptsl_torchrl.modules import care, grouped_task_ids
 from ptsl_torchrl.modules.care import CAREEncoder
 from ptsl_torchrl.modules.task_embeddings import load_task_embeddings, metaworld_task_names
 
@@ -33,6 +29,11 @@ def mt10_embeddings():
 def _encoder(embeddings, **overrides):
     torch.manual_seed(0)
     return CAREEncoder(obs_dim=OBS, task_embeddings=embeddings, **overrides)
+
+
+def general_path(monkeypatch):
+    """From now on in the test, encoders take their general (row gather) path whatever the ids."""
+    monkeypatch.setattr(care, "by_task_layout", lambda ids, t, grouped, general, ops: general(*ops))
 
 
 def _inputs(batch_shape, seed=0):
@@ -71,16 +72,21 @@ def test_shapes(mt10_embeddings, batch_shape):
     assert enc.expert_weights(task_id).shape == (*batch_shape, 4)
 
 
-def test_matches_explicit_mixture(mt10_embeddings):
+@pytest.mark.parametrize("ids", ["random", "grouped", "shuffled"])
+def test_matches_explicit_mixture(mt10_embeddings, ids):
     """Compare with a per-sample, per-expert loop written from the CAREEncoder equations."""
     enc = _encoder(mt10_embeddings)
     with torch.no_grad():
         for p in (enc.expert_in.bias, enc.expert_out.bias):
             p.normal_()
-    obs, task_id = _inputs((6,))
+    obs, task_id = _inputs((2 * T,))
+    if ids != "random":  # task-grouped: the batched path; shuffled: the gather
+        task_id = grouped_task_ids(2 * T, T)
+        if ids == "shuffled":
+            task_id = task_id[torch.randperm(2 * T)]
     te = enc.task_encoder
     rows = []
-    for b in range(6):
+    for b in range(2 * T):
         z = te.mlp(te.projection(mt10_embeddings[task_id[b]]))
         w = torch.softmax(enc.attention(z), dim=-1)
         experts = [
@@ -92,7 +98,7 @@ def test_matches_explicit_mixture(mt10_embeddings):
         rows.append(torch.cat([sum(w[k] * experts[k] for k in range(4)), z]))
     torch.testing.assert_close(enc(obs, task_id), torch.stack(rows))
     weights = enc.expert_weights(task_id)
-    torch.testing.assert_close(weights.sum(-1), torch.ones(6))
+    torch.testing.assert_close(weights.sum(-1), torch.ones(2 * T))
     assert (weights > 0).all()
 
 
@@ -163,8 +169,6 @@ def test_detach_choices(mt10_embeddings):
     torch.testing.assert_close(out, enc_default(obs, task_id).detach())
 
 
-# 40: equal blocks of 4; 23: T does not divide (the first 3 tasks have 3 rows, the others 2).
-@pytest.mark.parametrize("batch", [40, 23])
 @pytest.mark.parametrize(
     "detach",
     [
@@ -175,27 +179,26 @@ def test_detach_choices(mt10_embeddings):
     ],
     ids=["none", "attention", "task", "state"],
 )
-def test_grouped_rows_match_the_gather(mt10_embeddings, batch, detach):
+def test_grouped_path_matches_the_gather(mt10_embeddings, monkeypatch, detach):
     """The grouped path (task rows broadcast over blocks) against the id gather: values, grads."""
     results = {}
-    for dispatch in ("gather", "grouped", "auto"):
+    for path in ("grouped", "gather"):
+        if path == "gather":
+            general_path(monkeypatch)
         enc = _encoder(mt10_embeddings, **detach)
-        assert set_task_dispatch(enc, dispatch) == 1
-        obs = torch.randn(batch, OBS, generator=torch.Generator().manual_seed(3))
-        with task_grouped():
-            out = enc(obs, grouped_task_ids(batch, T))
+        obs = torch.randn(4 * T, OBS, generator=torch.Generator().manual_seed(3))
+        out = enc(obs, grouped_task_ids(4 * T, T))
         # Weight e and z differently, so that each part's gradient path is checked.
         (out.pow(2) * torch.linspace(0.5, 1.5, out.shape[-1])).sum().backward()
-        results[dispatch] = (out, [p.grad for p in enc.parameters()])
-    for dispatch in ("grouped", "auto"):
-        torch.testing.assert_close(results[dispatch][0], results["gather"][0])
-        for got, want in zip(results[dispatch][1], results["gather"][1], strict=True):
-            # A part cut off by a detach gets no gradient (None) or, through the gather's
-            # shared row table, an exact zero: the same for the optimiser.
-            if got is None or want is None:
-                assert all(g is None or not g.any() for g in (got, want))
-            else:
-                torch.testing.assert_close(got, want)
+        results[path] = (out, [p.grad for p in enc.parameters()])
+    torch.testing.assert_close(results["grouped"][0], results["gather"][0])
+    for got, want in zip(results["grouped"][1], results["gather"][1], strict=True):
+        # A part cut off by a detach gets no gradient (None) or an exact zero through a
+        # shared gather: the same for the optimiser.
+        if got is None or want is None:
+            assert all(g is None or not g.any() for g in (got, want))
+        else:
+            torch.testing.assert_close(got, want)
 
 
 def _twin_encoders(embeddings, obs, task_id):
@@ -212,24 +215,23 @@ def _twin_encoders(embeddings, obs, task_id):
     return encs, lambda: torch.vmap(call)(params, buffers)
 
 
-def test_grouped_path_under_vmap_and_batch_shapes(mt10_embeddings):
+def test_grouped_path_under_vmap_and_batch_shapes(mt10_embeddings, monkeypatch):
     """Grouped ids with a (T, P) batch shape and under SACLoss's vmap give the gather's values."""
     obs = torch.randn(T, 3, OBS, generator=torch.Generator().manual_seed(4))
     task_id = grouped_task_ids(3 * T, T).view(T, 3)
     encs, vmapped = _twin_encoders(mt10_embeddings, obs, task_id)
-    want = torch.stack([e(obs, task_id) for e in encs])  # outside task_grouped: the gather
-    with task_grouped():
-        torch.testing.assert_close(vmapped(), want)
-        torch.testing.assert_close(encs[1](obs, task_id), want[1])
+    got, got_one = vmapped(), encs[1](obs, task_id)
+    general_path(monkeypatch)
+    want = torch.stack([e(obs, task_id) for e in encs])
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(got_one, want[1])
 
 
-def test_grouped_dispatch_is_only_taken_inside_task_grouped(mt10_embeddings):
+def test_random_ids_match_row_by_row(mt10_embeddings):
     enc = _encoder(mt10_embeddings)
     obs, task_id = _inputs((20,))  # random ids: only the gather is right
     expected = torch.stack([enc(obs[i : i + 1], task_id[i : i + 1])[0] for i in range(20)])
     torch.testing.assert_close(enc(obs, task_id), expected)
-    with pytest.raises(ValueError, match="task_dispatch"):
-        _encoder(mt10_embeddings, task_dispatch="sorted")
 
 
 @pytest.mark.parametrize(

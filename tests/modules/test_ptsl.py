@@ -1,22 +1,15 @@
-"""Tests for the PTSL backbone and its per-task dispatch paths."""
+"""Tests for the PTSL backbone and its two per-task paths (task-grouped and bucketed)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from torch import nn
 from torch.func import functional_call, stack_module_state
 
-from ptsl_torchrl.modules import (
-    PTSLBackbone,
-    grouped_task_ids,
-    is_task_grouped,
-    set_task_dispatch,
-    task_grouped,
-    task_grouping_enabled,
-)
+from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids, is_task_grouped
 from ptsl_torchrl.modules.ptsl import (
     TaskLinear,
+    _bucket_plan,
     bucket_chunk_size,
     use_down_projection,
     use_up_projection,
@@ -25,7 +18,8 @@ from ptsl_torchrl.modules.ptsl import (
 T = 4
 # Small sizes where the project-or-not rule keeps P^0_down (in_dim 40) like CARE's 100-d input.
 DIMS = {"in_dim": 40, "out_dim": 3, "num_tasks": T, "hidden_dim": 16, "ptsl_dim": 6}
-PATHS = ("grouped", "bucketed", "gather")
+#: ``auto``: what ``forward`` picks from the ids; ``bucketed``: the general path, forced.
+PATHS = ("auto", "bucketed")
 COMPILE_WARNING = "ignore:`torch.jit.script_method` is deprecated:DeprecationWarning"
 
 
@@ -45,9 +39,43 @@ def _net(seed: int = 0, wake: bool = True, **overrides) -> PTSLBackbone:
     return net
 
 
-def _run(net: PTSLBackbone, x, task_id, path: str):
-    net.task_dispatch = path
-    return net(x, task_id)
+def _run(net: PTSLBackbone, x, task_id, path: str = "auto"):
+    """``net(x, task_id)``, or (``"bucketed"``) its general path whatever the ids."""
+    if path == "auto":
+        return net(x, task_id)
+    h, ids = x.reshape(-1, x.shape[-1]), task_id.reshape(-1)
+    return net._bucketed(h, ids).reshape(*task_id.shape, net.out_dim)
+
+
+def _reference(net: PTSLBackbone, x, task_id):
+    """The network computed per sample: each row multiplies its own task's gathered weights
+    (``(B, d_in, d_out)``, as the authors' code does), written from the equations."""
+    h, ids = x.reshape(-1, x.shape[-1]), task_id.reshape(-1)
+    xd_prev = td_prev = None
+    for i, (shared, ts) in enumerate(zip(net.shared, net.task_specific, strict=True)):
+        down = net._projection(net._down_keys[i])
+        up = net._projection(net._up_keys[i])
+        xd = h if down is None else down(h)
+        xin = xd if i == 0 or net.residual == "none" else net._mix(xd, xd_prev, td_prev)
+        td = torch.bmm(xin[:, None, :], ts.weight[ids]).squeeze(1) + ts.bias[ids]
+        y = shared(h) + (td if up is None else up(td))
+        h = torch.relu(y) if i < net.num_layers else y
+        xd_prev, td_prev = xd, td
+    return h.reshape(*task_id.shape, net.out_dim)
+
+
+def _count_paths(monkeypatch):
+    """Calls of TaskLinear's grouped and bucketed products, by path."""
+    calls = {"grouped": 0, "bucketed": 0}
+    for path in calls:
+        original = getattr(TaskLinear, f"forward_{path}")
+
+        def spy(self, *args, _path=path, _original=original):
+            calls[_path] += 1
+            return _original(self, *args)
+
+        monkeypatch.setattr(TaskLinear, f"forward_{path}", spy)
+    return calls
 
 
 # ----------------------------------------------------------------------------- structure
@@ -110,97 +138,136 @@ def test_reset_parameters_restores_init():
 
 
 # ----------------------------------------------------------------------------- forward
-@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("grouped", [True, False])
 @pytest.mark.parametrize("batch_shape", [(), (7,), (T, 3)])
-def test_output_shapes(path, batch_shape):
+def test_output_shapes(grouped, batch_shape):
     net = _net()
     x = torch.randn(*batch_shape, DIMS["in_dim"])
-    if path == "grouped":
-        # The grouped layout, read in row-major order: task-major for (T, 3), task 0 for ().
-        n = x[..., 0].numel()
-        task_id = grouped_task_ids(n, T).reshape(batch_shape)
-    else:
-        task_id = torch.randint(T, batch_shape)
-    assert _run(net, x, task_id, path).shape == (*batch_shape, DIMS["out_dim"])
+    n = x[..., 0].numel()
+    # Read in row-major order: task-major for (T, 3).
+    task_id = grouped_task_ids(n, T) if grouped else torch.randint(T, (n,))
+    task_id = task_id.reshape(batch_shape)
+    assert net(x, task_id).shape == (*batch_shape, DIMS["out_dim"])
 
 
 def test_init_equals_shared_trunk():
-    # At init the task branches add exact zeros, but the network multiplies [h ; td] by
-    # [W_SH ; P_up] in one matmul where the trunk multiplies h by W_SH: a different blocking of
-    # the same sums, equal up to float32 rounding.
+    # At init the projections are zero, so the task branches add zeros to the trunk's values.
+    # A float32 rounding tolerance (not exact equality) keeps the test independent of how the
+    # two computations group their matmul sums.
     net = _net(wake=False)
-    x = torch.randn(9, DIMS["in_dim"])
-    task_id = torch.randint(T, (9,))
+    x = torch.randn(2 * T, DIMS["in_dim"])
     want = net.shared_trunk(x)
     atol = 1e-6 * want.abs().max().item()
-    for path in ("bucketed", "gather"):
-        torch.testing.assert_close(_run(net, x, task_id, path), want, rtol=0, atol=atol)
+    for task_id in (grouped_task_ids(2 * T, T), torch.randint(T, (2 * T,))):
+        for path in PATHS:
+            torch.testing.assert_close(_run(net, x, task_id, path), want, rtol=0, atol=atol)
 
 
-@pytest.mark.parametrize("path", ["bucketed", "gather"])
-def test_task_sensitivity(path):
+def test_task_sensitivity():
     net = _net()
     x = torch.randn(8, DIMS["in_dim"])
     task_id = torch.zeros(8, dtype=torch.long)
     other = task_id.clone()
     other[3] = 2
-    a, b = _run(net, x, task_id, path), _run(net, x, other, path)
+    a, b = net(x, task_id), net(x, other)
     assert not torch.allclose(a[3], b[3])
     torch.testing.assert_close(a[torch.arange(8) != 3], b[torch.arange(8) != 3])
 
 
-@pytest.mark.parametrize("path", PATHS)
-def test_batch_independence(path):
+@pytest.mark.parametrize("grouped", [True, False])
+def test_batch_independence(grouped):
     net = _net()
     x = torch.randn(2 * T, DIMS["in_dim"])
-    task_id = grouped_task_ids(2 * T, T) if path == "grouped" else torch.randint(T, (2 * T,))
-    y = _run(net, x, task_id, path)
+    task_id = grouped_task_ids(2 * T, T) if grouped else torch.randint(T, (2 * T,))
+    y = net(x, task_id)
     x2 = x.clone()
     x2[5] = torch.randn(DIMS["in_dim"]) * 10
-    y2 = _run(net, x2, task_id, path)
+    y2 = net(x2, task_id)
     keep = torch.arange(2 * T) != 5
     torch.testing.assert_close(y[keep], y2[keep])
     assert not torch.allclose(y[5], y2[5])
 
 
+def test_the_path_is_read_from_the_ids(monkeypatch):
+    calls = _count_paths(monkeypatch)
+    net = _net()
+    layers = len(net.task_specific)
+    x = torch.randn(3 * T, DIMS["in_dim"])
+    grouped = grouped_task_ids(3 * T, T)
+    net(x, grouped)
+    assert calls == {"grouped": layers, "bucketed": 0}
+    # Shuffled, unequal counts, a row count T does not divide: the general path.
+    for task_id in (grouped.flip(0), torch.zeros(3 * T, dtype=torch.long)):
+        net(x, task_id)
+    net(x[:-1], grouped[:-1])
+    assert calls == {"grouped": layers, "bucketed": 3 * layers}
+    net(x.view(T, 3, -1), grouped.view(T, 3))  # grouped in row-major order
+    assert calls["grouped"] == 2 * layers
+
+
 @pytest.mark.parametrize("residual", ["none", "sum", "learnable_sum", "learnable_projection"])
 @pytest.mark.parametrize("batch_size", [1, 3, 8, 13, 40])
-def test_paths_agree(residual, batch_size):
+def test_paths_match_the_per_sample_computation(residual, batch_size):
     net = _net(residual=residual).double()
     x = torch.randn(batch_size, DIMS["in_dim"], dtype=torch.float64)
     grouped = grouped_task_ids(batch_size, T)
-    want = _run(net, x, grouped, "gather")
-    torch.testing.assert_close(_run(net, x, grouped, "grouped"), want)
-    torch.testing.assert_close(_run(net, x, grouped, "bucketed"), want)
-    # Arbitrary, unbalanced and single-task id sets through the bucketed path.
+    for path in PATHS:
+        torch.testing.assert_close(_run(net, x, grouped, path), _reference(net, x, grouped))
+    # Arbitrary, unbalanced and single-task id sets.
     for task_id in (
         torch.randint(T, (batch_size,)),
         torch.full((batch_size,), T - 1),
         torch.arange(batch_size) % 2,
     ):
-        torch.testing.assert_close(
-            _run(net, x, task_id, "bucketed"), _run(net, x, task_id, "gather")
-        )
+        torch.testing.assert_close(net(x, task_id), _reference(net, x, task_id))
 
 
-def test_paths_agree_on_gradients():
-    net = _net()
-    x = torch.randn(12, DIMS["in_dim"])
-    task_id = grouped_task_ids(12, T)
-    grads = {}
+@pytest.mark.parametrize("residual", ["none", "learnable_projection"])
+@pytest.mark.parametrize("grouped", [True, False])
+def test_paths_match_the_per_sample_gradients(residual, grouped):
+    """float32, both paths: values and every gradient (input and parameters)."""
+    net = _net(residual=residual)
+    x = torch.randn(4 * T, DIMS["in_dim"])
+    task_id = grouped_task_ids(4 * T, T)
+    if not grouped:
+        task_id = task_id[torch.randperm(4 * T)]
+    weights = torch.randn(4 * T, DIMS["out_dim"])
+    results = {}
+    for path in ("reference", *PATHS):
+        xg = x.clone().requires_grad_()
+        y = _reference(net, xg, task_id) if path == "reference" else _run(net, xg, task_id, path)
+        leaves = [xg, *net.parameters()]
+        results[path] = (y.detach(), torch.autograd.grad((y * weights).sum(), leaves))
+    want_y, want_grads = results["reference"]
     for path in PATHS:
-        net.zero_grad()
-        _run(net, x, task_id, path).square().sum().backward()
-        grads[path] = {n: p.grad.clone() for n, p in net.named_parameters()}
-    for path in ("grouped", "bucketed"):
-        for name, g in grads[path].items():
-            torch.testing.assert_close(g, grads["gather"][name], msg=name)
+        got_y, got_grads = results[path]
+        torch.testing.assert_close(got_y, want_y)
+        for got, want in zip(got_grads, want_grads, strict=True):
+            torch.testing.assert_close(got, want)
+
+
+def test_shuffled_batch_gets_the_per_sample_values():
+    # A task-balanced batch of 260 rows with its rows shuffled is not task-grouped: it must not
+    # be run as if it were (the values of a declared-grouped shuffled batch were off by up to
+    # 7e-3 in Q before the layout was read from the ids).
+    net = _net()
+    x = torch.randn(260, DIMS["in_dim"])
+    task_id = grouped_task_ids(260, T)[torch.randperm(260)]
+    torch.testing.assert_close(net(x, task_id), _reference(net, x, task_id))
+
+
+def test_task_linear_alone():
+    layer = TaskLinear(T, 5, 3)
+    with torch.no_grad():
+        layer.bias.normal_()
+    x = torch.randn(4 * T, 5)
+    for task_id in (grouped_task_ids(4 * T, T), torch.randint(T, (4 * T,))):
+        want = torch.bmm(x[:, None], layer.weight[task_id]).squeeze(1) + layer.bias[task_id]
+        torch.testing.assert_close(layer(x, task_id), want)
 
 
 def test_bucket_chunks_are_bounded():
     # At most ceil(B / c) + T chunks of c rows: no (B, d_in, d_out) weight copy.
-    from ptsl_torchrl.modules.ptsl import _bucket_plan
-
     for batch, tasks in [(1280, 10), (1280, 50), (7, 10)]:
         slot, source, chunk_task, chunk = _bucket_plan(torch.randint(tasks, (batch,)), tasks)
         assert chunk == bucket_chunk_size(batch, tasks)
@@ -215,18 +282,14 @@ def test_vmap_over_stacked_parameters():
     params, buffers = stack_module_state(nets)
     base = _net()
     x = torch.randn(2 * T, DIMS["in_dim"])
-    for path, task_id in [
-        ("grouped", grouped_task_ids(2 * T, T)),
-        ("bucketed", torch.arange(8) % 3),
-    ]:
-        base.task_dispatch = path
+    for task_id in (grouped_task_ids(2 * T, T), torch.arange(8) % 3):
 
         def call(p, b, x=x, task_id=task_id):
             return functional_call(base, (p, b), (x, task_id))
 
         out = torch.vmap(call, in_dims=(0, 0))(params, buffers)
         for i, net in enumerate(nets):
-            torch.testing.assert_close(out[i], _run(net, x, task_id, "gather"))
+            torch.testing.assert_close(out[i], _reference(net, x, task_id))
 
 
 # ----------------------------------------------------------------------------- gradient flow
@@ -318,7 +381,6 @@ def test_residual_needs_hidden_up_projections():
     ("kwargs", "match"),
     [
         ({"residual": "linear"}, "residual must be one of"),
-        ({"task_dispatch": "loop"}, "task_dispatch must be one of"),
         ({"ptsl_dim": 0}, "ptsl_dim"),
         ({"num_layers": 0}, "num_layers"),
         ({"shared_projection": "yes"}, "shared_projection"),
@@ -335,52 +397,26 @@ def test_task_id_shape_must_match():
         net(torch.randn(4, DIMS["in_dim"]), torch.zeros(3, dtype=torch.long))
 
 
-def test_grouped_batch_size_any():
+def test_grouped_layout_check():
     assert grouped_task_ids(7, 3).tolist() == [0, 0, 0, 1, 1, 2, 2]
     assert grouped_task_ids(2, 3).tolist() == [0, 1]
-    assert is_task_grouped(grouped_task_ids(10, 4).reshape(2, 5), 4)
-    assert not is_task_grouped(torch.tensor([1, 0]), 2)
+    assert bool(is_task_grouped(grouped_task_ids(10, 5).reshape(2, 5), 5))
+    assert not bool(is_task_grouped(torch.tensor([1, 0]), 2))
+    assert is_task_grouped(grouped_task_ids(7, 3), 3) is None  # unequal counts: never grouped
+    assert is_task_grouped(torch.zeros(0, dtype=torch.long), 3) is None
     with pytest.raises(ValueError):
         grouped_task_ids(4, 0)
 
 
-def test_task_grouped_context_and_auto_dispatch():
-    net = _net()
-    x = torch.randn(8, DIMS["in_dim"])
-    wrong = torch.zeros(8, dtype=torch.long)  # not the grouped layout
-    assert not task_grouping_enabled()
-    with task_grouped():
-        assert task_grouping_enabled()
-        y_grouped = net(x, wrong)  # ids are trusted, so rows are treated as tasks 0,0,1,1,...
-        with task_grouped(False):
-            assert not task_grouping_enabled()
-        assert task_grouping_enabled()
-    assert not task_grouping_enabled()
-    torch.testing.assert_close(y_grouped, _run(net, x, grouped_task_ids(8, T), "gather"))
-    net.task_dispatch = "auto"
-    torch.testing.assert_close(net(x, wrong), _run(net, x, wrong, "gather"))
-
-
-def test_set_task_dispatch():
-    model = nn.Sequential(_net(), _net())
-    assert set_task_dispatch(model, "gather") == 2
-    assert all(m.task_dispatch == "gather" for m in model)
-    with pytest.raises(ValueError, match="task_dispatch must be one of"):
-        set_task_dispatch(model, "fast")
-
-
 @pytest.mark.slow
 @pytest.mark.filterwarnings(COMPILE_WARNING)
-@pytest.mark.parametrize("path", ["grouped", "bucketed"])
 @pytest.mark.parametrize("residual", ["learnable_sum", "none"])
-def test_compile_matches_eager(path, residual):
+def test_compile_matches_eager(residual):
     torch._dynamo.reset()
     net = _net(residual=residual)
-    net.task_dispatch = "auto"
     compiled = torch.compile(net, fullgraph=True)
     x = torch.randn(2 * T, DIMS["in_dim"])
-    task_id = grouped_task_ids(2 * T, T) if path == "grouped" else torch.randint(T, (2 * T,))
-    with task_grouped(path == "grouped"):
-        want = net(x, task_id)
-        got = compiled(x, task_id)
-    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    grouped = grouped_task_ids(2 * T, T)
+    # One graph for both layouts: the check is in it (torch.cond).
+    for task_id in (grouped, grouped[torch.randperm(2 * T)], torch.randint(T, (2 * T,))):
+        torch.testing.assert_close(compiled(x, task_id), net(x, task_id), rtol=1e-5, atol=1e-5)
