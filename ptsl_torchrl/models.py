@@ -23,6 +23,10 @@ actor and each Q network have their own copy of everything:
 * ``care_ptsl`` (:func:`make_care_ptsl_networks`): the CARE encoder, then a PTSL backbone;
 * ``ptsl`` (:func:`make_ptsl_networks`): a PTSL backbone on the raw state.
 
+All but ``softmod`` are an encoder (none, one-hot, CARE) times a trunk (shared MLP, PTSL,
+multi-head MLP), built by :func:`make_encoder_trunk_networks`; ``make_<arch>_networks`` only
+names the pair and passes its options on.
+
 Where this differs from the authors' code (and why): there, the actor's and the critic's
 CARE experts are one tied tensor trained by the critic loss only, the actor's attention network
 is never trained, one task encoder is shared by actor and critic, and the twin Q networks share
@@ -42,7 +46,8 @@ copies, each initialised as the authors' code initialises its networks (:func:`i
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Literal
 
 import torch
 from tensordict.nn import InteractionType, TensorDictModule
@@ -69,6 +74,7 @@ __all__ = [
     "make_actor_critic",
     "make_care_networks",
     "make_care_ptsl_networks",
+    "make_encoder_trunk_networks",
     "make_mtmhsac_networks",
     "make_mtsac_networks",
     "make_networks",
@@ -179,12 +185,24 @@ class TanhLogStdNormalParams(nn.Module):
 # ============================================================================================
 
 
+#: Observation encoders of :func:`make_encoder_trunk_networks`: the raw state, the state with a
+#: one-hot task id appended, or CARE's mixture of experts (:class:`CAREEncoder`).
+Encoder = Literal["none", "one_hot", "care"]
+#: Trunks: a shared MLP, a PTSL backbone, or a shared MLP with one output head per task.
+Trunk = Literal["mlp", "ptsl", "multi_head"]
+_TRUNKS: dict[str, Callable[..., nn.Module]] = {
+    "mlp": SharedMLP,
+    "ptsl": PTSLBackbone,
+    "multi_head": MultiHeadMLP,
+}
+
+
 def _care_encoder(
     *,
     observation_dim: int,
     task_names: Sequence[str] | None,
     num_tasks: int,
-    task_embeddings_path: str | None,
+    task_embeddings_path: str | None = None,
     num_experts: int,
     encoder_hidden_dim: int,
     feature_dim: int,
@@ -207,6 +225,75 @@ def _care_encoder(
         task_encoding_dim=task_encoding_dim,
         detach_task_encoding_in_attention=detach_task_encoding_in_attention,
     )
+
+
+def make_encoder_trunk_networks(
+    *,
+    encoder: Encoder,
+    trunk: Trunk,
+    num_tasks: int,
+    observation_dim: int,
+    action_dim: int,
+    task_names: Sequence[str] | None = None,
+    encoder_kwargs: Mapping[str, object] | None = None,
+    trunk_kwargs: Mapping[str, object] | None = None,
+) -> tuple[ActorNetwork, QNetwork]:
+    """An actor and a Q network, each ``trunk(encoder(s, j), j)`` with its own copy of both.
+
+    Every architecture but Soft Modularization is one of these (``make_<arch>_networks``).
+
+    Keyword Args:
+        encoder: ``"none"`` (the raw state), ``"one_hot"`` (a one-hot task id appended) or
+            ``"care"`` (:class:`CAREEncoder`, built from ``encoder_kwargs``: the keyword
+            arguments of CARE in :func:`make_care_networks`).
+        trunk: ``"mlp"`` (:class:`SharedMLP`), ``"ptsl"`` (:class:`PTSLBackbone`) or
+            ``"multi_head"`` (:class:`MultiHeadMLP`), built from ``trunk_kwargs`` with the
+            input and output sizes (and, but for ``"mlp"``, ``num_tasks``) filled in: the
+            actor's trunk maps the encoding to ``2 |A|``, the Q network's ``[encoding ; a]``
+            to 1.
+        num_tasks: ``T``.
+        observation_dim: state size.
+        action_dim: ``|A|``.
+        task_names: the tasks in task-id order (CARE needs them).
+        encoder_kwargs: options of the encoder (CARE only).
+        trunk_kwargs: options of the trunk, e.g. ``hidden_dim``, ``num_layers``.
+
+    Returns:
+        ``(actor_net, q_net)``.
+    """
+    if trunk not in _TRUNKS:
+        raise ValueError(f"trunk must be one of {sorted(_TRUNKS)}, got {trunk!r}")
+    if encoder == "care":
+        encoders: list[nn.Module | None] = [
+            _care_encoder(
+                observation_dim=observation_dim,
+                task_names=task_names,
+                num_tasks=num_tasks,
+                **(encoder_kwargs or {}),
+            )
+            for _ in range(2)
+        ]
+        features = encoders[0].out_features
+    elif encoder == "one_hot":
+        encoders = [TaskOneHot(num_tasks), TaskOneHot(num_tasks)]
+        features = observation_dim + num_tasks
+    elif encoder == "none":
+        encoders = [None, None]
+        features = observation_dim
+    else:
+        raise ValueError(f"encoder must be one of ['care', 'none', 'one_hot'], got {encoder!r}")
+    kwargs = dict(trunk_kwargs or {})
+    if trunk != "mlp":
+        kwargs["num_tasks"] = num_tasks
+    make_trunk = _TRUNKS[trunk]
+    actor = ActorNetwork(encoders[0], make_trunk(in_dim=features, out_dim=2 * action_dim, **kwargs))
+    q = QNetwork(encoders[1], make_trunk(in_dim=features + action_dim, out_dim=1, **kwargs))
+    return actor, q
+
+
+# ============================================================================================
+# Per-architecture builders (keyword-only: a mistyped arch kwarg is a TypeError naming it)
+# ============================================================================================
 
 
 def make_mtsac_networks(
@@ -234,22 +321,14 @@ def make_mtsac_networks(
     Returns:
         ``(actor_net, q_net)``.
     """
-    encoder = TaskOneHot(num_tasks) if one_hot_task_id else None
-    in_dim = observation_dim + (num_tasks if one_hot_task_id else 0)
-    actor = ActorNetwork(
-        encoder,
-        SharedMLP(
-            in_dim=in_dim, hidden_dim=hidden_dim, num_layers=num_layers, out_dim=2 * action_dim
-        ),
+    return make_encoder_trunk_networks(
+        encoder="one_hot" if one_hot_task_id else "none",
+        trunk="mlp",
+        num_tasks=num_tasks,
+        observation_dim=observation_dim,
+        action_dim=action_dim,
+        trunk_kwargs={"hidden_dim": hidden_dim, "num_layers": num_layers},
     )
-    encoder = TaskOneHot(num_tasks) if one_hot_task_id else None
-    q = QNetwork(
-        encoder,
-        SharedMLP(
-            in_dim=in_dim + action_dim, hidden_dim=hidden_dim, num_layers=num_layers, out_dim=1
-        ),
-    )
-    return actor, q
 
 
 def make_mtmhsac_networks(
@@ -274,27 +353,14 @@ def make_mtmhsac_networks(
     Returns:
         ``(actor_net, q_net)``.
     """
-    actor = ActorNetwork(
-        None,
-        MultiHeadMLP(
-            in_dim=observation_dim,
-            hidden_dim=hidden_dim,
-            num_layers=num_layers,
-            out_dim=2 * action_dim,
-            num_tasks=num_tasks,
-        ),
+    return make_encoder_trunk_networks(
+        encoder="none",
+        trunk="multi_head",
+        num_tasks=num_tasks,
+        observation_dim=observation_dim,
+        action_dim=action_dim,
+        trunk_kwargs={"hidden_dim": hidden_dim, "num_layers": num_layers},
     )
-    q = QNetwork(
-        None,
-        MultiHeadMLP(
-            in_dim=observation_dim + action_dim,
-            hidden_dim=hidden_dim,
-            num_layers=num_layers,
-            out_dim=1,
-            num_tasks=num_tasks,
-        ),
-    )
-    return actor, q
 
 
 def make_softmod_networks(
@@ -376,58 +442,22 @@ def make_care_networks(
     Returns:
         ``(actor_net, q_net)``.
     """
-    encoders = [
-        _care_encoder(
-            observation_dim=observation_dim,
-            task_names=task_names,
-            num_tasks=num_tasks,
-            task_embeddings_path=task_embeddings_path,
-            num_experts=num_experts,
-            encoder_hidden_dim=encoder_hidden_dim,
-            feature_dim=feature_dim,
-            task_encoding_dim=task_encoding_dim,
-            detach_task_encoding_in_attention=detach_task_encoding_in_attention,
-        )
-        for _ in range(2)
-    ]
-    features = encoders[0].out_features
-    actor = ActorNetwork(
-        encoders[0],
-        SharedMLP(
-            in_dim=features, hidden_dim=hidden_dim, num_layers=num_layers, out_dim=2 * action_dim
-        ),
-    )
-    q = QNetwork(
-        encoders[1],
-        SharedMLP(
-            in_dim=features + action_dim, hidden_dim=hidden_dim, num_layers=num_layers, out_dim=1
-        ),
-    )
-    return actor, q
-
-
-def _ptsl(
-    *,
-    in_dim: int,
-    out_dim: int,
-    num_tasks: int,
-    hidden_dim: int,
-    num_layers: int,
-    ptsl_dim: int,
-    shared_projection: bool,
-    residual: Residual,
-    residual_previous_projection: bool,
-) -> PTSLBackbone:
-    return PTSLBackbone(
-        in_dim=in_dim,
-        out_dim=out_dim,
+    return make_encoder_trunk_networks(
+        encoder="care",
+        trunk="mlp",
         num_tasks=num_tasks,
-        hidden_dim=hidden_dim,
-        num_layers=num_layers,
-        ptsl_dim=ptsl_dim,
-        shared_projection=shared_projection,
-        residual=residual,
-        residual_previous_projection=residual_previous_projection,
+        observation_dim=observation_dim,
+        action_dim=action_dim,
+        task_names=task_names,
+        encoder_kwargs={
+            "num_experts": num_experts,
+            "encoder_hidden_dim": encoder_hidden_dim,
+            "feature_dim": feature_dim,
+            "task_encoding_dim": task_encoding_dim,
+            "detach_task_encoding_in_attention": detach_task_encoding_in_attention,
+            "task_embeddings_path": task_embeddings_path,
+        },
+        trunk_kwargs={"hidden_dim": hidden_dim, "num_layers": num_layers},
     )
 
 
@@ -473,33 +503,30 @@ def make_care_ptsl_networks(
     Returns:
         ``(actor_net, q_net)``.
     """
-    encoders = [
-        _care_encoder(
-            observation_dim=observation_dim,
-            task_names=task_names,
-            num_tasks=num_tasks,
-            task_embeddings_path=task_embeddings_path,
-            num_experts=num_experts,
-            encoder_hidden_dim=encoder_hidden_dim,
-            feature_dim=feature_dim,
-            task_encoding_dim=task_encoding_dim,
-            detach_task_encoding_in_attention=detach_task_encoding_in_attention,
-        )
-        for _ in range(2)
-    ]
-    features = encoders[0].out_features
-    ptsl_kwargs = {
-        "num_tasks": num_tasks,
-        "hidden_dim": hidden_dim,
-        "num_layers": num_layers,
-        "ptsl_dim": ptsl_dim,
-        "shared_projection": shared_projection,
-        "residual": residual,
-        "residual_previous_projection": residual_previous_projection,
-    }
-    actor = ActorNetwork(encoders[0], _ptsl(in_dim=features, out_dim=2 * action_dim, **ptsl_kwargs))
-    q = QNetwork(encoders[1], _ptsl(in_dim=features + action_dim, out_dim=1, **ptsl_kwargs))
-    return actor, q
+    return make_encoder_trunk_networks(
+        encoder="care",
+        trunk="ptsl",
+        num_tasks=num_tasks,
+        observation_dim=observation_dim,
+        action_dim=action_dim,
+        task_names=task_names,
+        encoder_kwargs={
+            "num_experts": num_experts,
+            "encoder_hidden_dim": encoder_hidden_dim,
+            "feature_dim": feature_dim,
+            "task_encoding_dim": task_encoding_dim,
+            "detach_task_encoding_in_attention": detach_task_encoding_in_attention,
+            "task_embeddings_path": task_embeddings_path,
+        },
+        trunk_kwargs={
+            "hidden_dim": hidden_dim,
+            "num_layers": num_layers,
+            "ptsl_dim": ptsl_dim,
+            "shared_projection": shared_projection,
+            "residual": residual,
+            "residual_previous_projection": residual_previous_projection,
+        },
+    )
 
 
 def make_ptsl_networks(
@@ -534,18 +561,21 @@ def make_ptsl_networks(
     Returns:
         ``(actor_net, q_net)``.
     """
-    ptsl_kwargs = {
-        "num_tasks": num_tasks,
-        "hidden_dim": hidden_dim,
-        "num_layers": num_layers,
-        "ptsl_dim": ptsl_dim,
-        "shared_projection": shared_projection,
-        "residual": residual,
-        "residual_previous_projection": residual_previous_projection,
-    }
-    actor = ActorNetwork(None, _ptsl(in_dim=observation_dim, out_dim=2 * action_dim, **ptsl_kwargs))
-    q = QNetwork(None, _ptsl(in_dim=observation_dim + action_dim, out_dim=1, **ptsl_kwargs))
-    return actor, q
+    return make_encoder_trunk_networks(
+        encoder="none",
+        trunk="ptsl",
+        num_tasks=num_tasks,
+        observation_dim=observation_dim,
+        action_dim=action_dim,
+        trunk_kwargs={
+            "hidden_dim": hidden_dim,
+            "num_layers": num_layers,
+            "ptsl_dim": ptsl_dim,
+            "shared_projection": shared_projection,
+            "residual": residual,
+            "residual_previous_projection": residual_previous_projection,
+        },
+    )
 
 
 #: ``arch`` name -> builder of ``(actor_net, q_net)``.

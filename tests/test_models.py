@@ -20,6 +20,7 @@ from ptsl_torchrl.models import (
     TanhLogStdNormalParams,
     init_weights_,
     make_actor_critic,
+    make_encoder_trunk_networks,
     make_networks,
     make_qvalue_nets,
 )
@@ -79,6 +80,38 @@ def _sac_batch(batch_size: int, *, grouped: bool) -> TensorDict:
 
 def test_archs_are_the_documented_ones():
     assert set(ARCHS) == {"mtsac", "mtmhsac", "softmod", "care", "care_ptsl", "ptsl"}
+
+
+@pytest.mark.parametrize("trunk", ["mlp", "ptsl", "multi_head"])
+@pytest.mark.parametrize("encoder", ["none", "one_hot", "care"])
+def test_every_encoder_and_trunk_combine(encoder, trunk):
+    care = {"num_experts": 2, "encoder_hidden_dim": 8, "feature_dim": 8, "task_encoding_dim": 8}
+    care["detach_task_encoding_in_attention"] = False
+    trunk_kwargs = {"hidden_dim": 16, "num_layers": 2}
+    if trunk == "ptsl":
+        trunk_kwargs["ptsl_dim"] = 4
+    actor, q = make_encoder_trunk_networks(
+        encoder=encoder,
+        trunk=trunk,
+        num_tasks=T,
+        observation_dim=OBS,
+        action_dim=4,
+        task_names=NAMES,
+        encoder_kwargs=care if encoder == "care" else None,
+        trunk_kwargs=trunk_kwargs,
+    )
+    obs, action, task_id = torch.randn(5, OBS), torch.rand(5, 4), torch.randint(T, (5,))
+    assert actor(obs, task_id).shape == (5, 8)
+    assert q(obs, action, task_id).shape == (5, 1)
+    assert actor.encoder is not q.encoder or encoder == "none"
+
+
+def test_encoder_trunk_rejects_unknown_parts():
+    common = {"num_tasks": T, "observation_dim": OBS, "action_dim": 4}
+    with pytest.raises(ValueError, match="encoder must be one of"):
+        make_encoder_trunk_networks(encoder="film", trunk="mlp", **common)
+    with pytest.raises(ValueError, match="trunk must be one of"):
+        make_encoder_trunk_networks(encoder="none", trunk="moe", **common)
 
 
 @pytest.mark.parametrize("arch", sorted(ARCHS))
