@@ -42,7 +42,6 @@ from ptsl_torchrl.config import ConfigError, validate_config
 from ptsl_torchrl.data import make_collector, make_replay_buffer
 from ptsl_torchrl.evaluation import default_episodes, evaluate, metrics_to_log
 from ptsl_torchrl.logging import RunLogger, make_loggers, truncate_csv_logs
-from ptsl_torchrl.policies import TaskGroupedPolicy
 from ptsl_torchrl.run_state import BufferState, CollectorState, EnvState
 from ptsl_torchrl.runinfo import run_environment
 from ptsl_torchrl.signals import GracefulStop
@@ -95,7 +94,6 @@ def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, A
         optimizers,
         target_updater,
         order=algo.update_order,
-        grouped=algo.sampler == "task_balanced",
         compile=algo.compile,
     )
 
@@ -154,7 +152,7 @@ def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, A
     steps_per_batch = algo.env_steps_per_batch
     collector = make_collector(
         train_env,
-        TaskGroupedPolicy(actor),
+        actor,
         frames_per_batch=num_tasks * steps_per_batch,
         total_frames=num_tasks * cfg.total_steps,
         init_random_frames=num_tasks * algo.init_random_steps,

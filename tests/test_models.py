@@ -12,7 +12,6 @@ from torchrl.data import Bounded, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 
-from ptsl_torchrl import models
 from ptsl_torchrl.keys import ACTION, LOC, OBSERVATION, SCALE, STATE_ACTION_VALUE, TASK_ID
 from ptsl_torchrl.models import (
     ARCHS,
@@ -21,10 +20,11 @@ from ptsl_torchrl.models import (
     TanhLogStdNormalParams,
     init_weights_,
     make_actor_critic,
+    make_encoder_trunk_networks,
     make_networks,
     make_qvalue_nets,
 )
-from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids, task_grouped
+from ptsl_torchrl.modules import PTSLBackbone, grouped_task_ids
 from ptsl_torchrl.modules.task_embeddings import metaworld_task_names
 
 T = 10
@@ -72,6 +72,7 @@ def _sac_batch(batch_size: int, *, grouped: bool) -> TensorDict:
     nxt["reward"] = torch.randn(batch_size, 1)
     nxt["done"] = torch.zeros(batch_size, 1, dtype=torch.bool)
     nxt["terminated"] = torch.zeros(batch_size, 1, dtype=torch.bool)
+    nxt["truncated"] = torch.zeros(batch_size, 1, dtype=torch.bool)
     td[ACTION] = torch.rand(batch_size, 4) * 2 - 1
     td["next"] = nxt
     return td
@@ -79,6 +80,38 @@ def _sac_batch(batch_size: int, *, grouped: bool) -> TensorDict:
 
 def test_archs_are_the_documented_ones():
     assert set(ARCHS) == {"mtsac", "mtmhsac", "softmod", "care", "care_ptsl", "ptsl"}
+
+
+@pytest.mark.parametrize("trunk", ["mlp", "ptsl", "multi_head"])
+@pytest.mark.parametrize("encoder", ["none", "one_hot", "care"])
+def test_every_encoder_and_trunk_combine(encoder, trunk):
+    care = {"num_experts": 2, "encoder_hidden_dim": 8, "feature_dim": 8, "task_encoding_dim": 8}
+    care["detach_task_encoding_in_attention"] = False
+    trunk_kwargs = {"hidden_dim": 16, "num_layers": 2}
+    if trunk == "ptsl":
+        trunk_kwargs["ptsl_dim"] = 4
+    actor, q = make_encoder_trunk_networks(
+        encoder=encoder,
+        trunk=trunk,
+        num_tasks=T,
+        observation_dim=OBS,
+        action_dim=4,
+        task_names=NAMES,
+        encoder_kwargs=care if encoder == "care" else None,
+        trunk_kwargs=trunk_kwargs,
+    )
+    obs, action, task_id = torch.randn(5, OBS), torch.rand(5, 4), torch.randint(T, (5,))
+    assert actor(obs, task_id).shape == (5, 8)
+    assert q(obs, action, task_id).shape == (5, 1)
+    assert actor.encoder is not q.encoder or encoder == "none"
+
+
+def test_encoder_trunk_rejects_unknown_parts():
+    common = {"num_tasks": T, "observation_dim": OBS, "action_dim": 4}
+    with pytest.raises(ValueError, match="encoder must be one of"):
+        make_encoder_trunk_networks(encoder="film", trunk="mlp", **common)
+    with pytest.raises(ValueError, match="trunk must be one of"):
+        make_encoder_trunk_networks(encoder="none", trunk="moe", **common)
 
 
 @pytest.mark.parametrize("arch", sorted(ARCHS))
@@ -139,8 +172,7 @@ def test_log_std_mapping():
 def test_runs_inside_sac_loss(arch, grouped):
     actor, qvalue = _build(arch)
     loss = SACLoss(actor, make_qvalue_nets(qvalue), loss_function="l2")
-    with task_grouped(grouped):
-        out = loss(_sac_batch(20, grouped=grouped))
+    out = loss(_sac_batch(20, grouped=grouped))
     total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
     assert torch.isfinite(total)
     total.backward()
@@ -265,76 +297,87 @@ def test_networks_compile(arch):
         arch=arch, num_tasks=T, observation_dim=OBS, action_dim=4, task_names=NAMES, **SMALL[arch]
     )
     obs, action = torch.randn(2 * T, OBS), torch.rand(2 * T, 4)
-    task_id = grouped_task_ids(2 * T, T)
-    for grouped in (False, True):
-        with task_grouped(grouped):
-            got_a = torch.compile(actor, fullgraph=True)(obs, task_id)
-            got_q = torch.compile(q, fullgraph=True)(obs, action, task_id)
-            torch.testing.assert_close(got_a, actor(obs, task_id), rtol=1e-5, atol=1e-5)
-            torch.testing.assert_close(got_q, q(obs, action, task_id), rtol=1e-5, atol=1e-5)
+    compiled_a = torch.compile(actor, fullgraph=True)
+    compiled_q = torch.compile(q, fullgraph=True)
+    grouped = grouped_task_ids(2 * T, T)
+    # One compiled graph serves both layouts: the grouped check is part of it (torch.cond).
+    for task_id in (grouped, grouped[torch.randperm(2 * T)]):
+        got_a = compiled_a(obs, task_id)
+        got_q = compiled_q(obs, action, task_id)
+        torch.testing.assert_close(got_a, actor(obs, task_id), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(got_q, q(obs, action, task_id), rtol=1e-5, atol=1e-5)
 
 
-def _fold_flags(module: nn.Module, fold: bool) -> None:
-    for sub in module.modules():
-        if hasattr(sub, "fold_task_encoding"):
-            sub.fold_task_encoding = fold
-
-
-@pytest.mark.filterwarnings(TARGET_WARNING)
-def test_folded_task_encoding_gives_the_same_sac_loss_and_gradients(
-    monkeypatch, fused_ptsl_task_at
-):
-    """CARE+PTSL with CARE's z taken once per task by the PTSL trunks (fold_task_encoding, the
-    default) and copied onto every row: the same losses and gradients, in SACLoss."""
-    from ptsl_torchrl.objectives import MultiTaskSACLoss
-
-    calls = fused_ptsl_task_at
-    monkeypatch.setattr(models, "FOLD_MIN_ROWS", 2 * T)  # fold this small batch too
-    actor, qvalue = _build("care_ptsl")
-    loss = MultiTaskSACLoss(
-        actor.double(), make_qvalue_nets(qvalue.double()), num_tasks=T, loss_function="l2"
-    )
-    with torch.no_grad():  # projections start at zero: give every gradient path a value
-        for name, p in loss.named_parameters():
+def _wake(module: nn.Module) -> None:
+    """Give the zero-initialised PTSL projections values, so that task branches contribute."""
+    with torch.no_grad():
+        for name, p in module.named_parameters():
             if "projections" in name:
-                p.normal_(0.0, 0.1)
-    batch = _sac_batch(2 * T, grouped=True).apply(
-        lambda t: t.double() if t.is_floating_point() else t
-    )
-    results = {}
-    for fold in (True, False):
-        _fold_flags(loss.actor_network, fold)
-        _fold_flags(loss.qvalue_network, fold)
-        loss.zero_grad()
-        calls.clear()
-        torch.manual_seed(1)
-        with task_grouped():
-            out = loss(batch.clone())
-        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        # actor, critics, target critics, critics in the actor loss: every PTSL call folded.
-        assert calls and all((at is not None) == fold for at in calls)
-        results[fold] = (
-            {k: v.detach() for k, v in out.items() if v.is_floating_point()},
-            {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None},
+                p.normal_(0.0, 0.3)
+
+
+@pytest.mark.parametrize("arch", ["care_ptsl", "ptsl", "care"])
+def test_shuffled_batches_get_the_per_row_values(arch):
+    """A batch whose ids are not task-grouped takes the general path, with the right values.
+
+    The rows of a task-balanced 260-row batch (26 per task), shuffled: each Q value equals
+    the network's value for that row alone, and the unshuffled batch's (grouped path) row.
+    """
+    _, qvalue = _build(arch)
+    qvalue.double()  # float64: differences of arithmetic order stay far below the tolerance
+    _wake(qvalue)
+    td = _batch((260,), grouped=True)
+    td[ACTION] = torch.rand(260, 4) * 2 - 1
+    td = td.apply(lambda t: t.double() if t.is_floating_point() else t)
+    perm = torch.randperm(260)
+    with torch.no_grad():
+        grouped = qvalue(td.clone())[STATE_ACTION_VALUE]
+        shuffled = qvalue(td[perm].clone())[STATE_ACTION_VALUE]
+        alone = torch.cat([qvalue(td[i : i + 1].clone())[STATE_ACTION_VALUE] for i in perm])
+    torch.testing.assert_close(shuffled, alone)
+    torch.testing.assert_close(shuffled, grouped[perm])
+
+
+@pytest.mark.slow
+# Tracing runs through torch's and tensordict's own code paths that warn (torch.jit deprecations,
+# autograd.Function instances, .grad probes of non-leaf tensors, lock_() under compile); under
+# warnings-as-errors dynamo turns each into an internal error.
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_compiled_update_matches_eager():
+    """The full CARE+PTSL SAC update under torch.compile, on grouped and shuffled batches."""
+    from ptsl_torchrl.objectives import MultiTaskSACLoss
+    from ptsl_torchrl.targets import make_target_updater
+    from ptsl_torchrl.update import make_sac_optimizers, make_sac_update
+
+    torch._dynamo.reset()
+    torch.manual_seed(3)
+    grouped = _sac_batch(2 * T, grouped=True)
+    shuffled = grouped[torch.randperm(2 * T)].clone()
+    results = []
+    for compile in (False, True):
+        actor, qvalue = _build("care_ptsl")
+        _wake(actor)
+        _wake(qvalue)
+        loss = MultiTaskSACLoss(actor, make_qvalue_nets(qvalue), num_tasks=T)
+        update = make_sac_update(
+            loss,
+            make_sac_optimizers(loss),
+            make_target_updater(loss, tau=0.005, tau_encoder=0.05),
+            compile=compile,
         )
-    (got_out, got_grads), (want_out, want_grads) = results[True], results[False]
-    assert got_out.keys() == want_out.keys() and got_grads.keys() == want_grads.keys()
-    for key in want_out:
-        torch.testing.assert_close(got_out[key], want_out[key], msg=key)
-    for name in want_grads:
-        torch.testing.assert_close(got_grads[name], want_grads[name], msg=name)
-
-
-def test_small_batches_copy_the_task_encoding(fused_ptsl_task_at):
-    """Below FOLD_MIN_ROWS (acting with one env per task) z is copied onto the rows."""
-    calls = fused_ptsl_task_at
-    _, qvalue = _build("care_ptsl")
-    rows = -(-models.FOLD_MIN_ROWS // T) * T  # the smallest grouped batch that folds
-    with torch.no_grad(), task_grouped():
-        qvalue(_sac_batch(T, grouped=True))
-        assert calls == [None]
-        qvalue(_sac_batch(rows, grouped=True))
-        assert calls[1:] == [50]  # z starts after CARE's 50 state features
+        torch.manual_seed(9)
+        metrics = [update(batch) for batch in (grouped, shuffled, grouped)]
+        params = torch.cat([p.detach().flatten() for p in loss.parameters()])
+        results.append((metrics, params))
+    (eager, eager_params), (compiled, compiled_params) = results
+    # Each update's losses are computed from the parameters the previous ones left.
+    for m_eager, m_compiled in zip(eager, compiled, strict=True):
+        for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+            torch.testing.assert_close(m_compiled[key], m_eager[key], rtol=1e-4, atol=1e-5)
+    # Adam moves a parameter by about lr = 3e-4 whatever its gradient's size, so a gradient at
+    # rounding level (a few of the 250k) can step either way: up to 3 steps apart.
+    torch.testing.assert_close(compiled_params, eager_params, rtol=1e-4, atol=3 * 3.5e-4)
 
 
 if __name__ == "__main__":
