@@ -31,6 +31,9 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import copy
+import itertools
+import math
 import statistics
 import sys
 import time
@@ -62,7 +65,7 @@ class _Case:
     preset: str
     mode: str
     num_params: int
-    update: Callable[[TensorDictBase], TensorDictBase]
+    update: Callable[[TensorDictBase], TensorDictBase | dict[str, torch.Tensor]]
     batch: TensorDictBase
     times_ms: list[float] = field(default_factory=list)
 
@@ -154,6 +157,127 @@ def build_case(
     )
     batch = make_batch(preset, batch_size, device, grouped=grouped)
     return _Case(preset, mode, num_params, update, batch)
+
+
+# ---- the same update written in plain PyTorch, for the framework's cost -----------------------
+
+
+class _PlainMLP(torch.nn.Module):
+    def __init__(self, sizes: Sequence[int]) -> None:
+        super().__init__()
+        layers: list[torch.nn.Module] = []
+        for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
+            layers.append(torch.nn.Linear(n_in, n_out))
+            if i < len(sizes) - 2:
+                layers.append(torch.nn.ReLU())
+        self.net = torch.nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+def make_plain_mtsac_update(
+    *,
+    observation_dim: int,
+    num_tasks: int,
+    hidden_dim: int,
+    num_layers: int,
+    device: torch.device,
+    gamma: float = 0.99,
+    tau: float = 0.005,
+    lr: float = 3e-4,
+) -> Callable[[TensorDictBase], dict[str, torch.Tensor]]:
+    """MT-SAC's update (twin Q, per-task α, Adam, Polyak) with no TorchRL or TensorDict module.
+
+    The same networks, losses and order as ``make_sac_update(order="sequential")`` with the
+    library's defaults (MSE critic loss, the ``α·(-log π - H̄)`` temperature loss): critic step,
+    actor step against the updated critic, α step, then the target critics move.
+    """
+    act = ACTION_DIM
+    hidden = [hidden_dim] * num_layers
+    actor = _PlainMLP([observation_dim, *hidden, 2 * act]).to(device)
+    critics = torch.nn.ModuleList(
+        _PlainMLP([observation_dim + act, *hidden, 1]) for _ in range(2)
+    ).to(device)
+    targets = copy.deepcopy(critics).requires_grad_(False)
+    log_alpha = torch.zeros(num_tasks, device=device, requires_grad=True)  # α = 1 at init
+    target_entropy = -float(act)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    critic_opt = torch.optim.Adam(critics.parameters(), lr=lr)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=lr)
+
+    def policy(obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = actor(obs).chunk(2, dim=-1)
+        std = torch.nn.functional.softplus(log_std) + 1e-4
+        dist = torch.distributions.Normal(mean, std)
+        raw = dist.rsample()
+        action = torch.tanh(raw)
+        # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), the stable form
+        jacobian = 2 * (math.log(2) - raw - torch.nn.functional.softplus(-2 * raw))
+        return action, dist.log_prob(raw).sum(-1) - jacobian.sum(-1)
+
+    def q_values(
+        nets: torch.nn.ModuleList, obs: torch.Tensor, action: torch.Tensor
+    ) -> torch.Tensor:
+        """``(2, B)``: both critics' values."""
+        x = torch.cat([obs, action], dim=-1)
+        return torch.stack([net(x).squeeze(-1) for net in nets])
+
+    def update(batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        obs = batch[keys.OBSERVATION]
+        action = batch[keys.ACTION]
+        task = batch[keys.TASK_ID].reshape(-1)
+        reward = batch[keys.NEXT, keys.REWARD].reshape(-1)
+        done = batch[keys.NEXT, keys.TERMINATED].reshape(-1).float()
+        next_obs = batch[keys.NEXT, keys.OBSERVATION]
+        alpha = log_alpha.detach().exp()[task]
+        # critic
+        with torch.no_grad():
+            next_action, next_log_prob = policy(next_obs)
+            next_q = q_values(targets, next_obs, next_action).min(0).values
+            target = reward + gamma * (1 - done) * (next_q - alpha * next_log_prob)
+        critic_loss = (q_values(critics, obs, action) - target).pow(2).mean(-1).sum()
+        critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_opt.step()
+        # actor, against the updated critic (whose parameters take no gradient here)
+        new_action, log_prob = policy(obs)
+        critics.requires_grad_(False)
+        q = q_values(critics, obs, new_action).min(0).values
+        critics.requires_grad_(True)
+        actor_loss = (alpha * log_prob - q).mean()
+        actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_opt.step()
+        # per-task temperatures
+        alpha_loss = (log_alpha.exp()[task] * (-log_prob.detach() - target_entropy)).mean()
+        alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        alpha_opt.step()
+        # Polyak update of the target critics
+        with torch.no_grad():
+            for p_target, p in zip(targets.parameters(), critics.parameters(), strict=True):
+                p_target.lerp_(p, tau)
+        return {"loss_qvalue": critic_loss, "loss_actor": actor_loss, "loss_alpha": alpha_loss}
+
+    return update
+
+
+def build_plain_case(preset: str, *, batch_size: int, device: torch.device) -> _Case:
+    """An MT-SAC preset's update in plain PyTorch (mode ``"plain"``), on the same batch."""
+    spec = PRESETS[preset]
+    if spec.arch != "mtsac":
+        raise ValueError(f"the plain PyTorch update exists for MT-SAC presets only, not {preset}")
+    update = make_plain_mtsac_update(
+        observation_dim=spec.observation_dim,
+        num_tasks=spec.num_tasks,
+        hidden_dim=spec.arch_kwargs["hidden_dim"],
+        num_layers=spec.arch_kwargs["num_layers"],
+        device=device,
+    )
+    actor, qvalue = build_preset(preset)
+    num_params = count_parameters(actor, qvalue, spec.num_tasks)["paper"]
+    return _Case(preset, "plain", num_params, update, make_batch(preset, batch_size, device))
 
 
 def _sync(device: torch.device) -> None:
@@ -290,6 +414,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="shuffle the batches' task ids (the per-task layers' general path)",
     )
+    parser.add_argument(
+        "--no-plain",
+        action="store_true",
+        help="leave out MT-SAC's update written in plain PyTorch (the framework's cost)",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
@@ -340,6 +469,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 flush=True,
             )
             cases.append(case)
+    if not args.no_plain:
+        for preset in presets:
+            if PRESETS[preset].arch == "mtsac":
+                case = build_plain_case(preset, batch_size=args.batch_size, device=device)
+                for _ in range(args.warmup):
+                    case.update(case.batch)
+                print(f"  built {preset} (plain PyTorch)", flush=True)
+                cases.append(case)
 
     for round_ in range(args.rounds):
         # Every other round runs backwards, so that no case always follows the same neighbour
@@ -380,6 +517,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.compile:
         value = ratio(cases, _find(cases, "care_ptsl", "MT10", "compiled"), args.stat)
         print(f"care_ptsl/mtsac ratio (compiled): {_fmt(value)}  (target <= 1.15)")
+    for bench in ("MT10", "MT50"):
+        ours, plain = _find(cases, "mtsac", bench, "eager"), _find(cases, "mtsac", bench, "plain")
+        value = _over(ours, plain, args.stat) if ours and plain else None
+        print(f"mtsac torchrl/plain ratio ({bench}): {_fmt(value)}  (target <= 1.10)")
     headline = _find(cases, "care_ptsl", "MT10", "eager")
     base = _find(cases, BASELINE, "MT10", "eager")
     if args.stat == "paired" and headline is not None and base is not None:

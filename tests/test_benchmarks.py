@@ -31,7 +31,7 @@ def _run(name: str, argv: list[str], monkeypatch) -> None:
 
 def test_update_benchmark_runs():
     module = _load("update_throughput")
-    argv = ["--presets", "mtsac_matched_mt10_v3", "care_ptsl_mt10_v3", "--batch-size", "20"]
+    argv = ["--presets", "mtsac_mt10_v3", "care_ptsl_mt10_v3", "--batch-size", "20"]
     argv += ["--rounds", "2", "--iters", "1", "--warmup", "1", "--stat", "paired", "--profile"]
     assert module.main(argv) == 0
 
