@@ -16,6 +16,10 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from ptsl_torchrl.sweeps import register_resolvers
+
+register_resolvers()  # ${if_sweep:...} in configs/config.yaml
+
 __all__ = ["SCHEMA", "ConfigError", "validate_config"]
 
 
@@ -134,7 +138,7 @@ def target_entropy(name: str, value: object) -> None:
 
 def resume(name: str, value: object) -> None:
     if not isinstance(value, bool) and not (isinstance(value, str) and value):
-        raise ConfigError(f"{name} must be true, false or a checkpoint path, got {value!r}")
+        raise ConfigError(f"{name} must be true, false, auto or a checkpoint path, got {value!r}")
 
 
 def benchmark(name: str, value: object) -> None:
@@ -195,6 +199,8 @@ SCHEMA: dict[str, Any] = {
     "threads": optional(positive_int),
     "run_name": text,
     "run_dir": text,
+    "sweep_name": optional(text),
+    "sweep_dir": optional(text),
     "env": {
         "name": text,
         "benchmark": benchmark,
@@ -372,6 +378,7 @@ def validate_config(cfg: DictConfig) -> list[str]:
             f"env.max_episode_steps={env.max_episode_steps}: checkpoints are taken at episode "
             "boundaries so that a resumed run continues exactly"
         )
-    if "/" in cfg.run_name:
-        raise ConfigError(f"run_name must not contain '/', got {cfg.run_name!r}")
+    for key in ("run_name", "sweep_name"):
+        if cfg[key] is not None and "/" in cfg[key]:
+            raise ConfigError(f"{key} must not contain '/', got {cfg[key]!r}")
     return names

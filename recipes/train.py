@@ -10,7 +10,11 @@ optimizers -> buffer -> logger -> the run's state (restored on resume) -> collec
 
 A bad key or value stops with one line and exit code 2 before any env, network or file is made.
 SIGINT, SIGTERM and SIGUSR2 stop the run at the end of the current episode with a checkpoint;
-``resume=true`` continues it exactly.
+``resume=true`` continues it exactly (``resume=auto``: continue if there is a checkpoint, else
+start). In a submitit job, SIGUSR2 then requeues the job, which continues from that checkpoint.
+A sweep (-m) writes each job's run into sweeps/<sweep_name>/<run_name>:
+
+    python recipes/train.py -m +experiment=care_ptsl_mt10_mwplus,mtsac_matched_mt10_mwplus seed=1,2
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from ptsl_torchrl.policies import TaskGroupedPolicy
 from ptsl_torchrl.run_state import BufferState, CollectorState, EnvState
 from ptsl_torchrl.runinfo import run_environment
 from ptsl_torchrl.signals import GracefulStop
+from ptsl_torchrl.sweeps import requeue_after_stop
 from ptsl_torchrl.targets import make_target_updater
 from ptsl_torchrl.update import make_sac_optimizers, make_sac_update
 
@@ -55,6 +60,10 @@ LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 
 class NonFiniteLossError(RuntimeError):
     """A loss became NaN or infinite; the last good checkpoint is kept as it was."""
+
+
+class RunFinishedError(ConfigError):
+    """The run to continue already reached total_steps."""
 
 
 def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, Any]:
@@ -297,9 +306,12 @@ def _resume_state(
     """The checkpoint to continue from (checked), or ``None`` for a new run; writes nothing.
 
     A new run needs a run dir that does not exist or is empty: an existing run is never
-    touched without ``resume``.
+    touched without ``resume``. ``resume=auto`` is ``true`` where run_dir has a checkpoint, else
+    ``false``.
     """
     resume = cfg.resume
+    if resume == "auto":
+        resume = ckpt_path.is_file()
     if resume is False:
         if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
             raise ConfigError(
@@ -323,7 +335,7 @@ def _resume_state(
         )
     done = int(state["counters"]["env_steps"])
     if done >= cfg.total_steps:
-        raise ConfigError(
+        raise RunFinishedError(
             f"the run in {run_dir} already reached total_steps={cfg.total_steps} (it is at "
             f"{done}): raise total_steps to continue it"
         )
@@ -380,6 +392,9 @@ def main(cfg: DictConfig) -> None:
     try:
         metrics = train(cfg)
     except (ConfigError, CheckpointError) as err:
+        if isinstance(err, RunFinishedError) and cfg.resume == "auto":
+            print(f"nothing to do: {err}")  # a re-launched sweep: this run had finished
+            return
         if os.environ.get("HYDRA_FULL_ERROR") == "1":
             raise
         print(f"error: {err}", file=sys.stderr)
@@ -390,6 +405,7 @@ def main(cfg: DictConfig) -> None:
             f"written to {Path(cfg.run_dir) / CHECKPOINT}; continue with resume=true",
             file=sys.stderr,
         )
+        requeue_after_stop(metrics["stopped_by"])  # in a submitit job: requeue it (and exit)
         sys.exit(metrics["exit_code"])
     print(
         f"done: {metrics['env_steps']} env steps per task, {metrics['updates']} updates, "

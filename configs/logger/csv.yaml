@@ -3,5 +3,6 @@ backend: csv
 mode: offline
 project: ptsl_torchrl
 entity: null
-group: null
+# The wandb group: the sweep's name in a sweep (-m), else none.
+group: ${if_sweep:${sweep_name},null}
 log_every: 1_000
