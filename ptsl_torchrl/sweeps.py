@@ -21,7 +21,7 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-__all__ = ["in_sweep", "register_resolvers", "requeue_after_stop"]
+__all__ = ["in_sweep", "register_resolvers", "requeue_after_stop", "sweep_job_overrides"]
 
 
 def in_sweep(root: Any = None) -> bool:
@@ -47,6 +47,20 @@ def register_resolvers() -> None:
     """Register ``if_sweep`` (done on import of :mod:`ptsl_torchrl.config`)."""
     if not OmegaConf.has_resolver("if_sweep"):
         OmegaConf.register_new_resolver("if_sweep", _if_sweep)
+
+
+def sweep_job_overrides(sweep_name: str, sweep_dir: str) -> list[str]:
+    """The overrides that make a single run (no ``-m``) a job of the sweep ``sweep_name`` in
+    ``sweep_dir``, exactly as a multirun job gets them from ``configs/config.yaml``: its run dir
+    in the sweep's folder, the sweep as wandb group and ``resume=auto`` (for launchers that
+    start each job as its own run, such as ``scripts/ray_sweep.py``)."""
+    return [
+        f"sweep_name={sweep_name}",
+        f"sweep_dir={sweep_dir}",
+        "run_dir=${sweep_dir}/${run_name}",
+        "logger.group=${sweep_name}",
+        "resume=auto",
+    ]
 
 
 def requeue_after_stop(signal_name: str) -> None:
