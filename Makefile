@@ -16,7 +16,7 @@ $(BIN)/.installed: pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) pip setuptools
 	$(PIP) torch
-	$(PIP) --no-build-isolation -e ".[dev]"
+	$(PIP) --no-build-isolation -e ".[dev,sweeps,ray]"
 	touch $@
 
 install: $(BIN)/.installed
@@ -27,7 +27,7 @@ lock:
 	$(PYTHON) -m venv .lock-venv
 	.lock-venv/bin/python -m pip install -q --upgrade pip setuptools
 	.lock-venv/bin/python -m pip install -q "torch==$(TORCH_RELEASE)"
-	.lock-venv/bin/python -m pip install -q -e ".[dev]"
+	.lock-venv/bin/python -m pip install -q -e ".[dev,sweeps,ray]"
 	.lock-venv/bin/python scripts/lock.py write .lock-venv/bin/python > $(LOCK).new
 	mv $(LOCK).new $(LOCK)
 	rm -rf .lock-venv

@@ -1,7 +1,8 @@
 """Write or check the dependency lock, ``requirements-lock.txt``.
 
 The lock is a pip constraints file with the exact version of every package that
-``pip install -e ".[dev]"`` installs (torch's CPU build included), plus pip and setuptools.
+``pip install -e ".[dev,sweeps,ray]"`` installs (the extras in ``LOCKED_EXTRAS``; torch's CPU
+build included), plus pip and setuptools.
 Its header records a digest of the dependency lists in ``pyproject.toml``, so that a change
 there without a new lock is caught.
 
@@ -25,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LOCK = ROOT / "requirements-lock.txt"
 PYPROJECT = ROOT / "pyproject.toml"
 #: The extras that the lock covers (what ``make install`` installs).
-LOCKED_EXTRAS = ("dev",)
+LOCKED_EXTRAS = ("dev", "sweeps", "ray")
 #: Installer packages kept in the lock (``pip freeze`` leaves them out by default).
 TOOLS = ("pip", "setuptools")
 DIGEST_PREFIX = "# pyproject digest: "
