@@ -195,7 +195,6 @@ def test_local_multirun_writes_one_sweep_folder_and_one_report(tmp_path):
     assert before == {run: (sweep / run / "checkpoint.pt").read_bytes() for run in runs}
 
 
-@pytest.mark.slow
 def test_submitit_local_sweep_of_two_jobs(tmp_path):
     args = ["-m", "hydra/launcher=submitit_local", "sweep_name=sub", *sweep_args(), "seed=1,2"]
     done = _cli(args, tmp_path)
@@ -221,7 +220,7 @@ def _submitit_task(cwd: Path, timeout: float = 120) -> int:
     raise AssertionError("no submitit job process found")
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # about a minute: a run of 300 steps, twice
 def test_submitit_requeue_after_sigusr2_continues_bit_identically(tmp_path):
     """SIGUSR2 (what SLURM sends before the time limit) to a submitit job: the run finishes its
     episode and checkpoints, submitit's handler requeues the job, and the requeued job resumes;
@@ -299,7 +298,6 @@ def test_slurm_sbatch_script_is_rendered_with_the_launcher_config(tmp_path):
     assert not list((tmp_path / "sweeps" / "slurm").glob("*__s*"))  # no job ran
 
 
-@pytest.mark.slow
 def test_ray_sweep_of_two_jobs_on_a_local_ray_instance(tmp_path):
     args = ["--address", "local", "--local-cpus", "2", "--sweep-name", "ray"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "WANDB_MODE": "offline"}
