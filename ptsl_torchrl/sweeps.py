@@ -77,11 +77,11 @@ def requeue_after_stop(signal_name: str) -> None:
     """
     if "SUBMITIT_FOLDER" not in os.environ:  # set by submitit's job runner only
         return
-    from submitit.core.job_environment import JobEnvironment, SignalHandler
+    from submitit.core.job_environment import SignalHandler
 
-    try:
-        preempt = JobEnvironment._usr_sig()
-    except RuntimeError:
+    # submitit's preemption signal: SIG + $SUBMITIT_PREEMPT_SIGNAL (documented; default USR2)
+    preempt = getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"), None)
+    if preempt is None:
         return
     if signal_name != preempt.name:
         return  # SIGTERM / SIGINT: a stop asked for, not a preemption

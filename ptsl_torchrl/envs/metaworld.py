@@ -345,8 +345,13 @@ class MetaWorldEnv(GymWrapper):
     """``GymWrapper`` over a Meta-World vector env, with the task names and the goal schedule.
 
     Built by :func:`make_metaworld_env`; not meant to be constructed directly.
+
+    Attributes:
+        vector_env: the gymnasium vector env it steps (one sub-env per task).
+        task_names: the tasks, in task-id order.
     """
 
+    vector_env: gym.vector.VectorEnv
     task_names: list[str]
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -357,7 +362,7 @@ class MetaWorldEnv(GymWrapper):
         if self.wrapper_frame_skip != 1:  # never set by make_metaworld_env
             return super()._step(tensordict)
         action = tensordict.get(keys.ACTION).detach().cpu().numpy()
-        obs, reward, terminated, truncated, info = self._env.step(action)
+        obs, reward, terminated, truncated, info = self.vector_env.step(action)
         terminated = torch.from_numpy(np.asarray(terminated, dtype=np.bool_)).unsqueeze(-1)
         truncated = torch.from_numpy(np.asarray(truncated, dtype=np.bool_)).unsqueeze(-1)
         source = {
@@ -372,17 +377,17 @@ class MetaWorldEnv(GymWrapper):
 
     def get_goal_state(self) -> list[dict[str, Any]]:
         """Goal-schedule state of every sub-env (for checkpoints)."""
-        return list(self._env.get_attr("goal_state"))
+        return list(self.vector_env.get_attr("goal_state"))
 
     def set_goal_state(self, state: Sequence[dict[str, Any]]) -> None:
         """Restore :meth:`get_goal_state`; takes effect at the next reset of each sub-env."""
         if len(state) != len(self.task_names):
             raise ValueError(f"expected {len(self.task_names)} sub-env states, got {len(state)}")
-        self._env.set_attr("goal_state", list(state))
+        self.vector_env.set_attr("goal_state", list(state))
 
     def goal_indices(self) -> list[int]:
         """Index (among each task's 50 goals) of the current goal of every sub-env."""
-        return [int(g) for g in self._env.get_attr("goal_index")]
+        return [int(g) for g in self.vector_env.get_attr("goal_index")]
 
 
 class MetaWorldTransformedEnv(TransformedEnv):
@@ -509,6 +514,7 @@ def make_metaworld_env(
 
     device = torch.device(device)
     base = MetaWorldEnv(venv, device=device)
+    base.vector_env = venv
     base.task_names = names
     base.set_info_dict_reader(_SuccessReader(len(names), device))
     env = MetaWorldTransformedEnv(base, AddTaskId(len(names), one_hot=one_hot))

@@ -622,7 +622,7 @@ def _broadcast_scalar_alpha_state(
     for name in ("log_alpha", "_target_entropy"):
         key = prefix + name
         value = state_dict.get(key)
-        own = module._parameters.get(name, module._buffers.get(name))
+        own = getattr(module, name, None)
         if not isinstance(value, Tensor) or own is None or value.shape == own.shape:
             continue
         if value.numel() == 1:
