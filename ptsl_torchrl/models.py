@@ -341,8 +341,9 @@ def make_mtmhsac_networks(
     task_names: Sequence[str] | None = None,
     hidden_dim: int = 400,
     num_layers: int = 3,
+    task_layers: int = 1,
 ) -> tuple[ActorNetwork, QNetwork]:
-    """MT-MH-SAC: a shared MLP trunk with one linear output head per task.
+    """MT-MH-SAC: a shared MLP trunk with per-task last layers.
 
     Keyword Args:
         num_tasks: ``T``.
@@ -351,6 +352,9 @@ def make_mtmhsac_networks(
         task_names: unused.
         hidden_dim: width of the shared hidden layers.
         num_layers: number of shared hidden layers.
+        task_layers: per-task layers, the output head included: 1 (Meta-World+'s MT-MH-SAC:
+            one output layer per task) or 2 (mtrl's multi-head SAC: a per-task ``H -> H``
+            layer, then the head; mtrl's shared trunk has ``num_layers=4``).
 
     Returns:
         ``(actor_net, q_net)``.
@@ -361,7 +365,11 @@ def make_mtmhsac_networks(
         num_tasks=num_tasks,
         observation_dim=observation_dim,
         action_dim=action_dim,
-        trunk_kwargs={"hidden_dim": hidden_dim, "num_layers": num_layers},
+        trunk_kwargs={
+            "hidden_dim": hidden_dim,
+            "num_layers": num_layers,
+            "task_layers": task_layers,
+        },
     )
 
 

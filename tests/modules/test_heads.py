@@ -156,3 +156,53 @@ def test_compile_matches_eager():
 
 if __name__ == "__main__":
     pytest.main([__file__])
+
+
+def _per_sample_task_layers(net: MultiHeadMLP, x: torch.Tensor, task_id: torch.Tensor):
+    """The per-task hidden layers and heads, row by row with explicit weights."""
+    h = net.trunk(x)
+    rows = []
+    for b in range(x.shape[0]):
+        j = int(task_id[b])
+        hb = h[b]
+        for layer in net.task_hidden:
+            hb = torch.relu(hb @ layer.weight[j] + layer.bias[j])
+        rows.append(hb @ net.heads.weight[j] + net.heads.bias[j])
+    return torch.stack(rows)
+
+
+@pytest.mark.parametrize("grouped", [True, False])
+def test_per_task_hidden_layers_match_a_per_sample_computation(grouped):
+    torch.manual_seed(0)
+    net = MultiHeadMLP(in_dim=6, hidden_dim=16, num_layers=2, out_dim=3, num_tasks=4, task_layers=2)
+    task_id = torch.arange(4).repeat_interleave(5)
+    if not grouped:
+        task_id = task_id[torch.randperm(20)]
+    x = torch.randn(20, 6, requires_grad=True)
+    out = net(x, task_id)
+    expected = _per_sample_task_layers(net, x, task_id)
+    torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-5)  # float32, other op order
+    (g,) = torch.autograd.grad(out.square().sum(), x)
+    (g_ref,) = torch.autograd.grad(expected.square().sum(), x)
+    torch.testing.assert_close(g, g_ref, rtol=1e-4, atol=1e-5)
+
+
+def test_mtrl_multi_head_variant_has_its_parameter_count():
+    """mtrl's multi-head SAC (4 shared layers of 400, a per-task 400 -> 400 layer, per-task
+    heads) on MT10 with the paper's 12-d state: 10.5 M parameters, counted the paper's way."""
+    from torchrl.data import Bounded
+
+    from ptsl_torchrl.models import make_actor_critic
+    from ptsl_torchrl.params import count_parameters
+
+    spec = Bounded(-1, 1, (4,))
+    kwargs = {"arch": "mtmhsac", "num_tasks": 10, "observation_dim": 12, "action_spec": spec}
+    actor, q = make_actor_critic(**kwargs, hidden_dim=400, num_layers=4, task_layers=2)
+    assert count_parameters(actor, q, 10)["paper"] == 10_506_530
+    actor, q = make_actor_critic(**kwargs, hidden_dim=400, num_layers=3)  # Meta-World+'s
+    assert count_parameters(actor, q, 10)["paper"] == 1_684_530
+
+
+def test_per_task_hidden_layers_need_a_trunk():
+    with pytest.raises(ValueError, match="num_layers >= 1"):
+        MultiHeadMLP(in_dim=6, hidden_dim=8, num_layers=0, out_dim=3, num_tasks=2, task_layers=2)
