@@ -73,12 +73,31 @@ def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, A
     """
     # ---- config, run dir and checkpoint: all checked before any env, network or file is made
     task_names = validate_config(cfg)
-    num_tasks = len(task_names)
     run_dir = Path(cfg.run_dir)
     ckpt_path = run_dir / CHECKPOINT
     resumed = _resume_state(cfg, run_dir, ckpt_path, task_names)
-    run_info = {"arch": cfg.model.arch, "model": _plain(cfg.model), "task_names": task_names}
 
+    # ---- from here on, a stop signal ends the run at the next episode end, with a checkpoint
+    message = (
+        f"finishing the current episode (at most {cfg.env.max_episode_steps} env steps), then "
+        "checkpointing"
+    )
+    with GracefulStop(message) as stop:
+        return _run(cfg, task_names, resumed, stop, halt_after_step)
+
+
+def _run(
+    cfg: DictConfig,
+    task_names: list[str],
+    resumed: dict[str, Any] | None,
+    stop: GracefulStop,
+    halt_after_step: int | None,
+) -> dict[str, Any]:
+    """The run itself, once :func:`train` has checked everything (reads top to bottom)."""
+    num_tasks = len(task_names)
+    run_dir = Path(cfg.run_dir)
+    ckpt_path = run_dir / CHECKPOINT
+    run_info = {"arch": cfg.model.arch, "model": _plain(cfg.model), "task_names": task_names}
     if resumed is not None:
         remove_stale_temp_files(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -215,72 +234,69 @@ def train(cfg: DictConfig, *, halt_after_step: int | None = None) -> dict[str, A
     step = done_steps
     stopped_by = None
     episode = env_cfg.max_episode_steps
-    with GracefulStop(
-        f"finishing the current episode (at most {episode} env steps), then checkpointing"
-    ) as stop:
-        timeit.erase()
-        timeit.mark_start("time/collect")
-        for batch in collector:
-            timeit.mark_end("time/collect")
-            with timeit("time/extend"):
-                replay_buffer.extend(batch)
-            step += steps_per_batch
+    timeit.erase()
+    timeit.mark_start("time/collect")
+    for batch in collector:
+        timeit.mark_end("time/collect")
+        with timeit("time/extend"):
+            replay_buffer.extend(batch)
+        step += steps_per_batch
 
-            # one update per vector-env step (utd_ratio), once the random phase is over
-            if step > algo.init_random_steps:
-                updates_owed += steps_per_batch * algo.utd_ratio
-                if algo.random_phase_burst and step - steps_per_batch <= algo.init_random_steps:
-                    updates_owed += algo.init_random_steps
-                n_updates = math.floor(updates_owed)
-                updates_owed -= n_updates
-                for _ in range(n_updates):
-                    with timeit("time/sample"):
-                        sample = replay_buffer.sample()
-                    with timeit("time/update"):
-                        losses.add(update(sample))
-                counters["updates"] += n_updates
+        # one update per vector-env step (utd_ratio), once the random phase is over
+        if step > algo.init_random_steps:
+            updates_owed += steps_per_batch * algo.utd_ratio
+            if algo.random_phase_burst and step - steps_per_batch <= algo.init_random_steps:
+                updates_owed += algo.init_random_steps
+            n_updates = math.floor(updates_owed)
+            updates_owed -= n_updates
+            for _ in range(n_updates):
+                with timeit("time/sample"):
+                    sample = replay_buffer.sample()
+                with timeit("time/update"):
+                    losses.add(update(sample))
+            counters["updates"] += n_updates
 
-            if step % cfg.logger.log_every < steps_per_batch and losses:
-                train_metrics = losses.pop_means(step, ckpt_path)
-                logger.log(
-                    {
-                        **train_metrics,
-                        "train/step_success": batch["next", "success"].float().mean().item(),
-                        "train/updates": counters["updates"],
-                        "train/frames": step * num_tasks,
-                        "time/sps": (step - start_step) / (time.perf_counter() - start),
-                        **timeit.todict(percall=True),  # seconds per call of each phase
-                    },
-                    step,
-                )
-                timeit.erase()
-            out_of_time = budget is not None and time.perf_counter() - start > budget
-            if cfg.eval_every and (step % cfg.eval_every == 0 or out_of_time):
-                with timeit("time/eval"):
-                    last_success = run_eval(step)
-            at_boundary = step % episode == 0
-            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
-                stop.signal and at_boundary
-            ):
-                with timeit("time/checkpoint"):
-                    checkpoint(step, updates_owed)
-                if halt_after_step is not None and step >= halt_after_step:
-                    break
-            if stop.signal and at_boundary:
-                stopped_by = stop.signal.name
-                break
-            if out_of_time:
-                break
-            bar.update(steps_per_batch)
-            bar.set_postfix(
-                frames=step * num_tasks,
-                success=f"{last_success:.2f}",
-                sps=f"{(step - start_step) / (time.perf_counter() - start):.0f}",
+        if step % cfg.logger.log_every < steps_per_batch and losses:
+            train_metrics = losses.pop_means(step, ckpt_path)
+            logger.log(
+                {
+                    **train_metrics,
+                    "train/step_success": batch["next", "success"].float().mean().item(),
+                    "train/updates": counters["updates"],
+                    "train/frames": step * num_tasks,
+                    "time/sps": (step - start_step) / (time.perf_counter() - start),
+                    **timeit.todict(percall=True),  # seconds per call of each phase
+                },
+                step,
             )
-            timeit.mark_start("time/collect")
-        else:
-            if cfg.checkpoint_every and step % cfg.checkpoint_every and step % episode == 0:
-                checkpoint(step, updates_owed)  # the last steps too, when they end the run
+            timeit.erase()
+        out_of_time = budget is not None and time.perf_counter() - start > budget
+        if cfg.eval_every and (step % cfg.eval_every == 0 or out_of_time):
+            with timeit("time/eval"):
+                last_success = run_eval(step)
+        at_boundary = step % episode == 0
+        if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
+            stop.signal and at_boundary
+        ):
+            with timeit("time/checkpoint"):
+                checkpoint(step, updates_owed)
+            if halt_after_step is not None and step >= halt_after_step:
+                break
+        if stop.signal and at_boundary:
+            stopped_by = stop.signal.name
+            break
+        if out_of_time:
+            break
+        bar.update(steps_per_batch)
+        bar.set_postfix(
+            frames=step * num_tasks,
+            success=f"{last_success:.2f}",
+            sps=f"{(step - start_step) / (time.perf_counter() - start):.0f}",
+        )
+        timeit.mark_start("time/collect")
+    else:
+        if cfg.checkpoint_every and step % cfg.checkpoint_every and step % episode == 0:
+            checkpoint(step, updates_owed)  # the last steps too, when they end the run
     bar.close()
     collector.shutdown()
     eval_env.close()

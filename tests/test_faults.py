@@ -395,3 +395,21 @@ def test_run_meta_and_config_are_written_atomically(finished_run):
     meta = json.loads((finished_run / "run_meta.json").read_text())
     assert meta["task_names"] == ["reach-v3", "drawer-close-v3"]
     assert not [p for p in finished_run.iterdir() if ".tmp-" in p.name]
+
+
+def test_signal_before_the_loop_stops_at_the_first_episode_end(tmp_path, monkeypatch):
+    """A stop signal that arrives while the envs are built (before any step) is kept: the run
+    stops at the end of its first episode, with a checkpoint."""
+    real = train_recipe.make_envs
+
+    def make_envs_then_signal(cfg):
+        envs = real(cfg)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return envs
+
+    monkeypatch.setattr(train_recipe, "make_envs", make_envs_then_signal)
+    run_dir = tmp_path / "run"
+    out = train_recipe.train(compose_config(tiny(run_dir, "checkpoint_every=0")))
+    assert out["stopped_by"] == "SIGTERM" and out["exit_code"] == 128 + signal.SIGTERM
+    assert out["env_steps"] == 10  # the first episode's end
+    assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["env_steps"] == 10
