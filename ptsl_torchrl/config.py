@@ -316,18 +316,15 @@ def _check_model(model: Mapping[str, Any], task_names: Sequence[str]) -> None:
 
 
 def _check_embeddings(path: str, task_names: Sequence[str]) -> None:
-    import torch
-
+    """The file loads for these tasks (the loader also rejects NaN and inf)."""
     from ptsl_torchrl.modules.task_embeddings import load_task_embeddings
 
     if not Path(path).is_file():
         raise ConfigError(f"model.task_embeddings_path: no such file {path!r}")
     try:
-        table = load_task_embeddings(task_names, path)
+        load_task_embeddings(task_names, path)
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise ConfigError(f"model.task_embeddings_path: {err}") from None
-    if not bool(torch.isfinite(table).all()):
-        raise ConfigError(f"model.task_embeddings_path={path!r}: the vectors hold NaN or inf")
 
 
 def validate_config(cfg: DictConfig) -> list[str]:

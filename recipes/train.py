@@ -19,6 +19,7 @@ A sweep (-m) writes each job's run into sweeps/<sweep_name>/<run_name>:
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -97,7 +98,8 @@ def _run(
     num_tasks = len(task_names)
     run_dir = Path(cfg.run_dir)
     ckpt_path = run_dir / CHECKPOINT
-    run_info = {"arch": cfg.model.arch, "model": _plain(cfg.model), "task_names": task_names}
+    model = OmegaConf.to_container(cfg.model, resolve=True)
+    run_info = {"model": model, "task_names": task_names}  # what a resume must match
     if resumed is not None:
         remove_stale_temp_files(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -161,7 +163,7 @@ def _run(
         wandb_id=counters["wandb_id"],
     )
     logger = RunLogger(loggers, skip_until=logged_until)
-    atomic_write_text(run_dir / "run_meta.json", _json(meta))
+    atomic_write_text(run_dir / "run_meta.json", json.dumps(meta, indent=2))
     atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
     # ---- the run's state: one mapping, written by checkpoint() and read back on resume
@@ -338,10 +340,11 @@ def _resume_state(
         raise ConfigError(f"resume=true but there is no checkpoint at {path}")
     state = load_checkpoint(path)
     run = state["run"]
-    if run.get("arch") != cfg.model.arch or run.get("model") != _plain(cfg.model):
+    model = OmegaConf.to_container(cfg.model, resolve=True)  # its arch included
+    if run.get("model") != model:
         raise CheckpointError(
             f"{path} was written by another architecture: model {run.get('model')}, while this "
-            f"config has {_plain(cfg.model)}"
+            f"config has {model}"
         )
     if list(run.get("task_names", [])) != task_names:
         raise CheckpointError(
@@ -389,16 +392,6 @@ class _LossAccumulator:
                 f"({ckpt_path}) was left untouched."
             )
         return means
-
-
-def _plain(node: Any) -> Any:
-    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
-
-
-def _json(data: dict[str, Any]) -> str:
-    import json
-
-    return json.dumps(data, indent=2)
 
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="config")
