@@ -7,10 +7,9 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
-from ptsl_torchrl import keys
-from ptsl_torchrl.envs import action_spec_unbatched, make_metaworld_env
+from ptsl_torchrl.envs import make_metaworld_env
 from ptsl_torchrl.evaluation import make_eval_env
-from ptsl_torchrl.models import make_actor_critic, make_qvalue_nets
+from ptsl_torchrl.models import make_actor_critic_from_env, make_qvalue_nets
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 
 __all__ = ["make_agent", "make_envs"]
@@ -43,13 +42,9 @@ def make_envs(cfg: DictConfig, *, protocol: str | None = None) -> tuple[EnvBase,
 
 def make_agent(cfg: DictConfig, env: EnvBase) -> tuple[ProbabilisticActor, MultiTaskSACLoss]:
     """Actor and multi-task SAC loss (twin critics, targets, per-task α) for ``env``."""
-    task_names = env.base_env.task_names
-    actor, qvalue = make_actor_critic(
-        **OmegaConf.to_container(cfg.model, resolve=True),
-        num_tasks=len(task_names),
-        observation_dim=env.observation_spec[keys.OBSERVATION].shape[-1],
-        action_spec=action_spec_unbatched(env),
-        task_names=task_names,
+    num_tasks = len(env.base_env.task_names)
+    actor, qvalue = make_actor_critic_from_env(
+        env, **OmegaConf.to_container(cfg.model, resolve=True)
     )
     device = torch.device(cfg.device)
     actor, qvalue = actor.to(device), qvalue.to(device)
@@ -58,7 +53,7 @@ def make_agent(cfg: DictConfig, env: EnvBase) -> tuple[ProbabilisticActor, Multi
         actor_network=actor,
         # two independently initialised critics (SACLoss would otherwise re-draw one uniformly)
         qvalue_network=make_qvalue_nets(qvalue),
-        num_tasks=len(task_names),
+        num_tasks=num_tasks,
         loss_function=algo.loss_function,
         alpha_init=algo.alpha_init,
         target_entropy=algo.target_entropy,
