@@ -47,6 +47,7 @@ from ptsl_torchrl.config import ConfigError, validate_config
 from ptsl_torchrl.data import make_collector, make_replay_buffer
 from ptsl_torchrl.evaluation import default_episodes, evaluate, metrics_to_log
 from ptsl_torchrl.logging import RunLogger, make_loggers, truncate_csv_logs
+from ptsl_torchrl.protocols import protocol_of
 from ptsl_torchrl.run_state import BufferState, CollectorState, EnvState
 from ptsl_torchrl.runinfo import run_environment
 from ptsl_torchrl.signals import GracefulStop
@@ -148,8 +149,11 @@ def _run(
         "run_name": cfg.run_name,
         "method": cfg.preset,
         "arch": cfg.model.arch,
-        "benchmark": env_cfg.benchmark if isinstance(env_cfg.benchmark, str) else "custom",
-        "protocol": env_cfg.protocol,
+        # MT10 / MT50, or the task list itself ("reach-v3", "reach-v3+drawer-close-v3")
+        "benchmark": env_cfg.benchmark
+        if isinstance(env_cfg.benchmark, str)
+        else "+".join(task_names),
+        "protocol": protocol_of(env_cfg, cfg.eval_episodes),  # from the settings used
         "seed": cfg.seed,
         "task_names": task_names,
         **run_environment(),

@@ -154,8 +154,93 @@ def test_csv_reader_matches_torchrl_csvlogger(tmp_path: Path):
     assert run.meta.seed == 3 and run.meta.commit == "unknown" and run.config is None
     assert list(run.task_success) == list(TASKS)
     assert run.task_success["push"].exactly_at(100) == 1.0
-    (run_dir / "config.yaml").write_text("seed: 3\n")
+    (run_dir / "config.yaml").write_text(_config_yaml(PAPER_ENV))
     assert load_run(run_dir).config == run_dir / "config.yaml"
+    (run_dir / "config.yaml").write_text("seed: 3\n")
+    with pytest.raises(ReportError, match="cannot read the run's env settings"):
+        load_run(run_dir)
+
+
+PAPER_ENV = {
+    "protocol": "paper",
+    "goals": "fixed",
+    "max_episode_steps": 150,
+    "reward_function_version": "v1",
+    "normalize_reward": True,
+}
+MWPLUS_ENV = {
+    "protocol": "mwplus",
+    "goals": "resample",
+    "max_episode_steps": 500,
+    "reward_function_version": "v2",
+    "normalize_reward": False,
+}
+
+
+def _config_yaml(env: dict, eval_episodes: int | None = None) -> str:
+    lines = [f"eval_episodes: {'null' if eval_episodes is None else eval_episodes}", "env:"]
+    lines += [f"  {k}: {str(v).lower() if isinstance(v, bool) else v}" for k, v in env.items()]
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize(
+    "env, eval_episodes, expected",
+    [
+        (PAPER_ENV, None, "paper"),
+        (PAPER_ENV, 1, "paper"),
+        (MWPLUS_ENV, None, "mwplus"),
+        (MWPLUS_ENV, 50, "mwplus"),
+        # env=mt10_paper with v2, unnormalised rewards: not the paper protocol
+        (
+            PAPER_ENV | {"reward_function_version": "v2", "normalize_reward": False},
+            None,
+            "custom: fixed goals, 150 steps, v2 reward, 1 eval episode per task on the training "
+            "goals",
+        ),
+        (
+            MWPLUS_ENV,
+            10,
+            "custom: resample goals, 500 steps, v2 reward, 10 eval episodes per task on all 50 "
+            "goals in turn",
+        ),
+        (
+            PAPER_ENV | {"max_episode_steps": 500},
+            None,
+            "custom: fixed goals, 500 steps, v1 reward, normalised, 1 eval episode per task on "
+            "the training goals",
+        ),
+    ],
+)
+def test_protocol_is_derived_from_the_settings_used(
+    tmp_path: Path, env: dict, eval_episodes, expected: str
+):
+    from ptsl_torchrl.protocols import protocol_label, protocol_of
+
+    assert protocol_of(env, eval_episodes) == expected
+    label = protocol_label(expected)
+    if expected in PROTOCOL_LABELS:
+        assert label == PROTOCOL_LABELS[expected]
+    else:
+        assert label == f"custom protocol ({expected.removeprefix('custom: ')})"
+    # The report takes the run's config over what its run_meta.json claims.
+    run = make_run(tmp_path, method="m", seed=0, success={0: 0.0}, protocol="paper")
+    (run / "config.yaml").write_text(_config_yaml(env, eval_episodes))
+    loaded = load_run(run)
+    assert loaded.meta.protocol == expected and loaded.meta.protocol_label == label
+
+
+def test_report_labels_a_mislabelled_paper_run_as_custom(tmp_path: Path):
+    root = tmp_path / "runs"
+    v2 = PAPER_ENV | {"reward_function_version": "v2", "normalize_reward": False}
+    for seed in (0, 1):
+        run = make_run(root, method="m", seed=seed, success={0: 0.0, 10: 0.5})
+        (run / "config.yaml").write_text(_config_yaml(v2))
+    paths = write_report(
+        [root], tmp_path / "out", steps=[None], command="c", report_commit="x", num_resamples=50
+    )
+    md = paths["markdown"].read_text()
+    assert PROTOCOL_LABELS["paper"] not in md
+    assert "custom protocol (fixed goals, 150 steps, v2 reward, 1 eval episode" in md
 
 
 def test_series_keeps_last_value_of_a_repeated_step_and_sorts():
@@ -459,7 +544,7 @@ def test_write_report_outputs(runs_root: Path, tmp_path: Path):
         ("missing_metric", "is missing or empty"),
         ("inconsistent_tasks", "inconsistent task lists"),
         ("partial_tasks", "per-task success is missing"),
-        ("bad_protocol", "allowed: \\['mwplus', 'paper'\\]"),
+        ("bad_protocol", "allowed: \\['mwplus', 'paper'\\] or 'custom: <settings>'"),
         ("duplicate_seed", "appear more than once"),
         ("no_csv", "no CSV logs found"),
         ("run_name_mismatch", "csv/ holds \\['m__MT10__paper__s0'\\], but run_name is 'other'"),

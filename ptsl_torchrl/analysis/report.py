@@ -25,7 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from .runs import PROTOCOL_LABELS, SUCCESS_METRIC, load_runs
+from ptsl_torchrl.protocols import protocol_label
+
+from .runs import SUCCESS_METRIC, load_runs
 from .stats import DEFAULT_RESAMPLES
 from .summary import GroupReport, PanelComparison, Report, StepSummary, build_report
 
@@ -82,7 +84,7 @@ def write_success_plot(report: Report, path: str | Path) -> Path:
             ax.plot(c.steps, c.mean, marker="o", markersize=3, color=color, label=label)
             if len(rep.runs) > 1:
                 ax.fill_between(c.steps, c.mean - c.sem, c.mean + c.sem, color=color, alpha=0.2)
-        ax.set_title(f"{benchmark}\n{PROTOCOL_LABELS[protocol]}", fontsize=9)
+        ax.set_title(f"{benchmark}\n{protocol_label(protocol)}", fontsize=9)
         ax.set_xlabel("environment steps per task")
         ax.set_ylabel("mean success rate")
         ax.set_ylim(-0.02, 1.02)
@@ -312,7 +314,7 @@ def render_markdown(
 
     comparisons = {(c.benchmark, c.protocol): c for c in report.comparisons}
     for (benchmark, protocol), reps in report.panels().items():
-        label = f"{benchmark}, {PROTOCOL_LABELS[protocol]}"
+        label = f"{benchmark}, {protocol_label(protocol)}"
         lines += _comparison_lines(comparisons[(benchmark, protocol)], label, figures, ci_pct)
         lines += _per_task_lines(reps, label)
         lines += _per_seed_lines(reps, label)

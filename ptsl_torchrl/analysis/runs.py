@@ -16,6 +16,7 @@ paper's training curves. Run directories can sit at any depth below the folders 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -23,6 +24,15 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+from omegaconf import OmegaConf
+
+from ptsl_torchrl.protocols import (
+    NAMED_PROTOCOLS,
+    PROTOCOL_LABELS,
+    is_protocol,
+    protocol_label,
+    protocol_of,
+)
 
 __all__ = [
     "CONFIG_FILE",
@@ -48,11 +58,6 @@ SUCCESS_METRIC = "eval/success_rate"
 #: Per-task evaluation success is logged as ``f"{PER_TASK_SUCCESS_PREFIX}{task_name}"``.
 PER_TASK_SUCCESS_PREFIX = SUCCESS_METRIC + "/"
 
-#: The protocol labels printed next to every number. ``run_meta.json`` must use one of these keys.
-PROTOCOL_LABELS: dict[str, str] = {
-    "paper": "paper protocol (fixed goals, 150 steps, v1 reward)",
-    "mwplus": "Meta-World+ protocol (resampled goals, 500 steps, v2 reward)",
-}
 
 RUN_META_FILE = "run_meta.json"
 CONFIG_FILE = "config.yaml"
@@ -124,8 +129,8 @@ class RunMeta:
 
     @property
     def protocol_label(self) -> str:
-        """Human-readable protocol label (see :data:`PROTOCOL_LABELS`)."""
-        return PROTOCOL_LABELS[self.protocol]
+        """Human-readable protocol label (see :func:`~ptsl_torchrl.protocols.protocol_label`)."""
+        return protocol_label(self.protocol)
 
 
 @dataclass(frozen=True)
@@ -189,7 +194,8 @@ def read_run_meta(run_dir: str | Path) -> RunMeta:
 
     Raises:
         ReportError: the file is missing, not JSON, lacks a required key, or has a bad value
-            (``protocol`` must be one of :data:`PROTOCOL_LABELS`).
+            (``protocol`` must be a named protocol or a custom one, see
+            :mod:`ptsl_torchrl.protocols`).
     """
     path = Path(run_dir) / RUN_META_FILE
     try:
@@ -206,9 +212,10 @@ def read_run_meta(run_dir: str | Path) -> RunMeta:
     for key in ("run_name", "method", "benchmark"):
         if not isinstance(raw[key], str) or not raw[key]:
             raise ReportError(f"{path}: {key!r} must be a non-empty string, got {raw[key]!r}")
-    if raw["protocol"] not in PROTOCOL_LABELS:
+    if not is_protocol(raw["protocol"]):
         raise ReportError(
-            f"{path}: unknown protocol {raw['protocol']!r}; allowed: {sorted(PROTOCOL_LABELS)}"
+            f"{path}: unknown protocol {raw['protocol']!r}; allowed: {sorted(PROTOCOL_LABELS)} "
+            "or 'custom: <settings>'"
         )
     # bool is an int subclass, and `"seed": true` is surely a mistake.
     if not isinstance(raw["seed"], int) or isinstance(raw["seed"], bool):
@@ -281,6 +288,10 @@ def load_run(run_dir: str | Path) -> Run:
     """
     run_dir = Path(run_dir)
     meta = read_run_meta(run_dir)
+    config = run_dir / CONFIG_FILE
+    if config.is_file():
+        # The settings the run used decide its protocol, whatever its metadata says.
+        meta = dataclasses.replace(meta, protocol=protocol_from_config(config))
     scalars_dir = run_dir / "csv" / meta.run_name / "scalars"
     if not scalars_dir.is_dir():
         csv_dirs = sorted(p.name for p in (run_dir / "csv").glob("*") if p.is_dir())
@@ -309,7 +320,6 @@ def load_run(run_dir: str | Path) -> Run:
             f"(expected {PER_TASK_SUCCESS_PREFIX}<task> for every task in task_names)"
         )
     task_success = {t: logged_tasks[t] for t in meta.task_names} if logged_tasks else {}
-    config = run_dir / CONFIG_FILE
     return Run(
         path=run_dir,
         meta=meta,
@@ -317,6 +327,20 @@ def load_run(run_dir: str | Path) -> Run:
         success=success,
         task_success=task_success,
     )
+
+
+def protocol_from_config(path: str | Path) -> str:
+    """The protocol of the run whose resolved ``config.yaml`` is at ``path``.
+
+    Raises:
+        ReportError: the file is not a YAML mapping with the env settings a protocol needs.
+    """
+    path = Path(path)
+    try:
+        cfg = OmegaConf.to_container(OmegaConf.load(path))
+        return protocol_of(cfg["env"], cfg.get("eval_episodes"))
+    except Exception as err:  # not YAML, not a mapping, or settings missing
+        raise ReportError(f"{path}: cannot read the run's env settings ({err})") from None
 
 
 def load_runs(roots: Sequence[str | Path]) -> list[Run]:
@@ -364,6 +388,9 @@ def group_runs(runs: Sequence[Run]) -> dict[GroupKey, list[Run]]:
     return dict(sorted(groups.items(), key=lambda kv: _group_order(kv[0])))
 
 
-def _group_order(key: GroupKey) -> tuple[str, int, str]:
-    # Benchmarks alphabetically, protocols in PROTOCOL_LABELS order (paper first), then methods.
-    return key.benchmark, list(PROTOCOL_LABELS).index(key.protocol), key.method
+def _group_order(key: GroupKey) -> tuple[str, int, str, str]:
+    # Benchmarks alphabetically, the named protocols in order (paper first), custom ones after
+    # them alphabetically, then methods.
+    named = list(NAMED_PROTOCOLS)
+    rank = named.index(key.protocol) if key.protocol in named else len(named)
+    return key.benchmark, rank, key.protocol, key.method

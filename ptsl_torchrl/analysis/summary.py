@@ -20,9 +20,10 @@ from typing import Literal
 
 import numpy as np
 
+from ptsl_torchrl.protocols import protocol_label
+
 from .runs import (
     PER_TASK_SUCCESS_PREFIX,
-    PROTOCOL_LABELS,
     SUCCESS_METRIC,
     GroupKey,
     ReportError,
@@ -148,7 +149,7 @@ class GroupReport:
     @property
     def protocol_label(self) -> str:
         """Human-readable protocol label."""
-        return PROTOCOL_LABELS[self.key.protocol]
+        return protocol_label(self.key.protocol)
 
 
 @dataclass(frozen=True)
@@ -188,7 +189,7 @@ class PanelComparison:
     @property
     def protocol_label(self) -> str:
         """Human-readable protocol label."""
-        return PROTOCOL_LABELS[self.protocol]
+        return protocol_label(self.protocol)
 
 
 @dataclass(frozen=True)
