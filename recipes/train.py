@@ -140,10 +140,16 @@ def _run(
     )
 
     # ---- logger: CSV always, wandb (offline by default) when configured
-    counters = {"env_steps": 0, "updates": 0, "updates_owed": 0.0, "wandb_id": None}
+    counters = {
+        "env_steps": 0,
+        "updates": 0,
+        "updates_owed": 0.0,
+        "wandb_id": None,
+        "elapsed_s": 0.0,  # wall time of the loop, over every resume
+    }
     logged_until = -1
     if resumed is not None:
-        counters = dict(resumed["counters"])
+        counters = {"elapsed_s": 0.0, **resumed["counters"]}
         logged_until = truncate_csv_logs(run_dir / "csv", counters["env_steps"])
     meta = {
         "run_name": cfg.run_name,
@@ -210,7 +216,7 @@ def _run(
 
     def checkpoint(step: int, updates_owed: float) -> None:
         losses.check_finite(step, ckpt_path)  # never save a diverged run over a good one
-        counters.update(env_steps=step, updates_owed=updates_owed)
+        counters.update(env_steps=step, updates_owed=updates_owed, elapsed_s=elapsed())
         save_checkpoint(
             {
                 "run": run_info,
@@ -236,6 +242,11 @@ def _run(
     updates_owed = float(counters["updates_owed"])  # fractional updates carried over
     train_metrics: dict[str, float] = {}
     start, start_step = time.perf_counter(), done_steps
+    elapsed_before = float(counters["elapsed_s"])
+
+    def elapsed() -> float:
+        return elapsed_before + time.perf_counter() - start
+
     budget = cfg.time_budget_s
     step = done_steps
     stopped_by = None
@@ -271,6 +282,7 @@ def _run(
                     "train/updates": counters["updates"],
                     "train/frames": step * num_tasks,
                     "time/sps": (step - start_step) / (time.perf_counter() - start),
+                    "time/elapsed_s": elapsed(),
                     **timeit.todict(percall=True),  # seconds per call of each phase
                 },
                 step,
