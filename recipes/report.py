@@ -4,13 +4,17 @@ Finds every run directory (a folder with ``run_meta.json``) at any depth under t
 a sweep folder with nested run directories gives one report; reads each run's CSV logs; groups the
 runs by (benchmark, protocol, method) with seeds as replicates; and writes into ``--out``
 ``success_curve.png``, rliable's figures per (benchmark, protocol) (``aggregate_*.png``,
-``improvement_*.png``, ``profile_*.png``), ``report.md`` and ``report.json``
-(see :mod:`ptsl_torchrl.analysis`). The bootstrap is seeded: the same runs give the same report.
+``improvement_*.png``, ``profile_*.png``), ``alpha_entropy.png`` when runs logged SAC's
+``train/alpha`` or ``train/entropy``, ``report.md`` and ``report.json``
+(see :mod:`ptsl_torchrl.analysis`). For every run and seed the report gives the first eval step
+whose success reaches ``--threshold`` (default 0.9), the final success and the wall time. The
+bootstrap is seeded: the same runs give the same report.
 
 Usage::
 
     python recipes/report.py runs/ --out docs/results/my_report --steps 0,100000,final
     python recipes/report.py runs/a runs/b --out report --steps 0,30000,final
+    python recipes/report.py runs/sanity --out report --threshold 0.8
 
 Exit status: 0 on success, 2 on bad input (no runs, missing metrics, inconsistent task lists).
 """
@@ -18,6 +22,7 @@ Exit status: 0 on success, 2 on bad input (no runs, missing metrics, inconsisten
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import subprocess
 import sys
@@ -29,6 +34,7 @@ matplotlib.use("Agg")  # files only, no window
 
 from ptsl_torchrl.analysis import (
     DEFAULT_RESAMPLES,
+    DEFAULT_THRESHOLD,
     ReportError,
     default_machine,
     write_report,
@@ -51,6 +57,16 @@ def _parse_steps(text: str) -> list[int | None]:
                 "comma-separated (e.g. 0,30000,final)"
             )
     return steps
+
+
+def _parse_threshold(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"bad threshold {text!r}: a success rate in [0, 1]")
+    return value
 
 
 def _git_commit() -> str:
@@ -88,6 +104,13 @@ def _parser() -> argparse.ArgumentParser:
         help=f"bootstrap resamples of every confidence interval (default: {DEFAULT_RESAMPLES})",
     )
     p.add_argument("--bootstrap-seed", type=int, default=0, help="bootstrap seed (default: 0)")
+    p.add_argument(
+        "--threshold",
+        type=_parse_threshold,
+        default=DEFAULT_THRESHOLD,
+        help="success rate whose first reaching step is reported per run and seed "
+        f"(default: {DEFAULT_THRESHOLD})",
+    )
     return p
 
 
@@ -105,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             machine=default_machine(),
             num_resamples=args.bootstrap_resamples,
             bootstrap_seed=args.bootstrap_seed,
+            threshold=args.threshold,
         )
     except ReportError as err:
         print(f"report.py: error: {err}", file=sys.stderr)

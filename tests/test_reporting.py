@@ -15,6 +15,9 @@ import pytest
 matplotlib.use("Agg")
 
 from ptsl_torchrl.analysis import (
+    ALPHA_METRIC,
+    ELAPSED_METRIC,
+    ENTROPY_METRIC,
     PER_TASK_SUCCESS_PREFIX,
     PROTOCOL_LABELS,
     SUCCESS_METRIC,
@@ -23,6 +26,7 @@ from ptsl_torchrl.analysis import (
     aggregate_estimates,
     build_report,
     find_run_dirs,
+    format_duration,
     group_runs,
     interquartile_mean,
     load_run,
@@ -53,8 +57,12 @@ def make_run(
     protocol: str = "paper",
     benchmark: str = "MT10",
     tasks: tuple[str, ...] = TASKS,
+    extra: dict[str, dict[int, float]] | None = None,
 ) -> Path:
-    """Writes a run directory by hand, in the layout TorchRL's CSVLogger produces."""
+    """Writes a run directory by hand, in the layout TorchRL's CSVLogger produces.
+
+    ``extra`` holds further metrics to log (``train/alpha``, ``time/elapsed_s``, ...).
+    """
     name = f"{method}__{benchmark}__{protocol}__s{seed}"
     run_dir = root / name
     _write_meta(
@@ -73,6 +81,7 @@ def make_run(
     metrics = {SUCCESS_METRIC: success}
     for task, values in (task_success or {}).items():
         metrics[PER_TASK_SUCCESS_PREFIX + task] = values
+    metrics.update(extra or {})
     for metric, values in metrics.items():
         path = scalars / f"{metric}.csv"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -578,6 +587,176 @@ def test_bad_input_raises(tmp_path: Path, case: str, message: str):
         build_report(load_runs(find_run_dirs([root])))
 
 
+# ------------------------------------------------- steps to threshold, α and entropy
+
+PAPER = PROTOCOL_LABELS["paper"]
+
+
+@pytest.fixture
+def sanity_root(tmp_path: Path) -> Path:
+    """Single-task runs, as a sanity suite writes them: each run's benchmark is its task."""
+    root = tmp_path / "sanity"
+    reach = {"benchmark": "reach-v3", "tasks": ("reach-v3",)}
+    make_run(
+        root,
+        method="mtsac",
+        seed=0,
+        success={0: 0.0, 10000: 0.5, 20000: 0.9, 30000: 1.0},
+        extra={
+            ELAPSED_METRIC: {20000: 300.0, 30000: 738.0},  # 12.3 min
+            ALPHA_METRIC: {5000: 1.0, 15000: 0.1, 25000: 0.01},
+            ENTROPY_METRIC: {5000: 2.0, 15000: 0.5, 25000: -1.0},
+        },
+        **reach,
+    )
+    make_run(
+        root,
+        method="mtsac",
+        seed=1,
+        success={0: 0.0, 10000: 0.95, 20000: 0.8, 30000: 0.85},
+        extra={ALPHA_METRIC: {5000: 0.5, 15000: 0.2, 25000: 0.02}},  # no wall time, no entropy
+        **reach,
+    )
+    make_run(
+        root,
+        method="mtsac",
+        seed=0,
+        success={0: 0.0, 30000: 0.4},
+        extra={ELAPSED_METRIC: {30000: 7200.0}},
+        benchmark="push-v3",
+        tasks=("push-v3",),
+    )
+    return root
+
+
+def test_first_step_reaching_a_threshold_and_final_success(sanity_root: Path):
+    runs = {(r.meta.benchmark, r.meta.seed): r for r in load_runs([sanity_root])}
+    r0, r1, push = runs[("reach-v3", 0)], runs[("reach-v3", 1)], runs[("push-v3", 0)]
+    assert r0.first_step_reaching(0.9) == 20000  # exactly the threshold counts
+    assert r1.first_step_reaching(0.9) == 10000  # the first step, though it drops later
+    assert push.first_step_reaching(0.9) is None and push.first_step_reaching(0.4) == 30000
+    assert (r0.final_success, r1.final_success, push.final_success) == (1.0, 0.85, 0.4)
+    assert (r0.wall_time_s, r1.wall_time_s, push.wall_time_s) == (738.0, None, 7200.0)
+    # The optional metrics a run logged, and only those.
+    assert set(r0.scalars) == {ALPHA_METRIC, ENTROPY_METRIC, ELAPSED_METRIC}
+    assert set(r1.scalars) == {ALPHA_METRIC} and set(push.scalars) == {ELAPSED_METRIC}
+    # A mean over tasks that is the threshold up to rounding reaches it.
+    assert Series.from_pairs([(0, 0.1), (5, 0.3 * 3)]).values[-1] < 0.9
+    near = make_run(
+        sanity_root / "near", method="m", seed=0, success={0: 0.1, 5: 0.3 * 3}, tasks=("t",)
+    )
+    assert load_run(near).first_step_reaching(0.9) == 5
+
+    report = build_report(list(runs.values()), num_resamples=20)
+    groups = {rep.key.benchmark: rep for rep in report.groups}
+    t = groups["reach-v3"].to_threshold
+    assert (t.threshold, t.seeds, t.first_steps, t.reached) == (0.9, (0, 1), (20000, 10000), 2)
+    assert t.final_success == (1.0, 0.85) and t.final_steps == (30000, 30000)
+    assert t.wall_time_s == (738.0, None)
+    t = groups["push-v3"].to_threshold
+    assert (t.first_steps, t.reached, t.wall_time_s) == ((None,), 0, (7200.0,))
+    with pytest.raises(ReportError, match="threshold must be a success rate"):
+        build_report(list(runs.values()), threshold=1.5, num_resamples=20)
+
+
+def test_wall_time_format():
+    assert format_duration(None) == "–"
+    assert format_duration(42.4) == "42 s"
+    assert format_duration(738.0) == "12.3 min"
+    assert format_duration(7200.0) == "2.0 h"
+
+
+def test_alpha_and_entropy_trajectories(tmp_path: Path):
+    root = tmp_path / "runs"
+    # The seeds log alpha at different steps: their values are interpolated onto the steps
+    # (of either seed) that both cover, 5 and 10.
+    make_run(root, method="m", seed=0, success={0: 0.0}, extra={ALPHA_METRIC: {0: 1.0, 10: 0.5}})
+    make_run(root, method="m", seed=1, success={0: 0.0}, extra={ALPHA_METRIC: {5: 0.8, 20: 0.2}})
+    make_run(root, method="m", seed=2, success={0: 0.0})  # logged neither
+    (rep,) = build_report(load_runs([root]), num_resamples=20).groups
+    assert list(rep.train_curves) == [ALPHA_METRIC]
+    mc = rep.train_curves[ALPHA_METRIC]
+    assert mc.seeds == (0, 1)
+    np.testing.assert_array_equal(mc.steps, [5, 10])
+    np.testing.assert_allclose(mc.mean, [(0.75 + 0.8) / 2, (0.5 + 0.6) / 2])
+    np.testing.assert_allclose(mc.low, [0.75, 0.5])
+    np.testing.assert_allclose(mc.high, [0.8, 0.6])
+    assert mc.final_per_seed == (0.5, 0.2) and mc.final_steps == (10, 20)
+    assert mc.final_mean == pytest.approx(0.35)
+
+
+def test_report_steps_to_threshold_and_alpha_entropy(sanity_root: Path, tmp_path: Path):
+    paths = write_report(
+        [sanity_root], tmp_path / "out", command="c", report_commit="x", num_resamples=20
+    )
+    assert paths["alpha_entropy"] == tmp_path / "out" / "alpha_entropy.png"
+    png = paths["alpha_entropy"].read_bytes()
+    assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000
+
+    md = paths["markdown"].read_text()
+    assert "## Steps to success ≥ 0.9" in md
+    assert (
+        f"| mtsac | reach-v3 | {PAPER} | 2 / 2 | s0: 20000, s1: 10000 "
+        "| s0: 1.000 (30000), s1: 0.850 (30000) | s0: 12.3 min, s1: – |"
+    ) in md
+    assert (
+        f"| mtsac | push-v3 | {PAPER} | 0 / 1 | s0: not reached | s0: 0.400 (30000) | s0: 2.0 h |"
+        in md
+    )
+    # The runs table: last step, final success, first step >= 0.9, wall time.
+    assert "| last step | final success | first step ≥ 0.9 | wall time |" in md
+    assert "| 30000 | 1.000 | 20000 | 12.3 min |" in md
+    assert "| 30000 | 0.850 | 10000 | – |" in md
+    assert "| 30000 | 0.400 | not reached | 2.0 h |" in md
+    assert "![α and policy entropy vs steps per task](alpha_entropy.png)" in md
+    # Final alpha: mean of (0.01, 0.02) and its range; entropy from seed 0 only.
+    assert (
+        f"| reach-v3 | {PAPER} | mtsac | 0.015 [0.01, 0.02] (n=2, step 25000) "
+        "| -1 (n=1, step 25000) |"
+    ) in md
+    assert "| push-v3 |" not in md.split("## Entropy temperature")[1].split("##")[0]
+
+    data = json.loads(paths["json"].read_text())
+    assert data["threshold"] == 0.9
+    groups = {g["benchmark"]: g for g in data["groups"]}
+    reach, push = groups["reach-v3"], groups["push-v3"]
+    assert reach["to_threshold"] == {
+        "threshold": 0.9,
+        "seeds": [0, 1],
+        "reached": 2,
+        "first_step": [20000, 10000],
+        "final_step": [30000, 30000],
+        "final_success": [1.0, 0.85],
+        "wall_time_s": [738.0, None],
+    }
+    assert push["to_threshold"]["first_step"] == [None] and push["to_threshold"]["reached"] == 0
+    run0, run1 = reach["runs"]
+    assert (run0["first_step_at_threshold"], run0["final_success"], run0["wall_time_s"]) == (
+        20000,
+        1.0,
+        738.0,
+    )
+    assert run1["wall_time_s"] is None and run1["final_step"] == 30000
+    alpha = reach["train_metrics"][ALPHA_METRIC]
+    assert alpha["seeds"] == [0, 1] and alpha["final_mean"] == pytest.approx(0.015)
+    assert alpha["final_per_seed"] == [0.01, 0.02] and alpha["steps"] == [5000, 15000, 25000]
+    assert alpha["min"] == [0.5, 0.1, 0.01] and alpha["max"] == [1.0, 0.2, 0.02]
+    entropy = reach["train_metrics"][ENTROPY_METRIC]
+    assert entropy["seeds"] == [0] and entropy["final_mean"] == -1.0
+    assert push["train_metrics"] == {}
+
+
+def test_no_alpha_entropy_figure_without_the_metrics(runs_root: Path, tmp_path: Path):
+    out = tmp_path / "out"
+    paths = write_report([runs_root], out, command="c", report_commit="x", num_resamples=20)
+    assert "alpha_entropy" not in paths and not (out / "alpha_entropy.png").exists()
+    md = paths["markdown"].read_text()
+    assert "alpha_entropy" not in md and "Entropy temperature" not in md
+    # Runs without time/elapsed_s: no wall time.
+    assert all(g["train_metrics"] == {} for g in json.loads(paths["json"].read_text())["groups"])
+    assert "| 60000 | 0.750 | not reached | – |" in md  # care_ptsl seed 2 ends at 0.75
+
+
 def _load_cli():
     spec = importlib.util.spec_from_file_location("report_cli", REPO / "recipes" / "report.py")
     module = importlib.util.module_from_spec(spec)
@@ -608,6 +787,29 @@ def test_cli_exit_code_on_bad_input(tmp_path: Path):
     assert proc.returncode == 2
     assert "no run found" in proc.stderr
     assert not (tmp_path / "report.md").exists()
+
+
+def test_cli_custom_threshold(sanity_root: Path, tmp_path: Path, capsys):
+    cli = _load_cli()
+    out = tmp_path / "out"
+    argv = [str(sanity_root), "--out", str(out), "--bootstrap-resamples", "20"]
+    assert cli.main([*argv, "--threshold", "0.4"]) == 0
+    md = (out / "report.md").read_text()
+    assert "## Steps to success ≥ 0.4" in md and "--threshold 0.4" in md
+    assert "| 1 / 1 | s0: 30000 |" in md  # push-v3 reaches 0.4 at its last eval
+    assert "| 2 / 2 | s0: 10000, s1: 10000 |" in md
+    data = json.loads((out / "report.json").read_text())
+    assert data["threshold"] == 0.4
+    assert {g["benchmark"]: g["to_threshold"]["reached"] for g in data["groups"]} == {
+        "push-v3": 1,
+        "reach-v3": 2,
+    }
+    capsys.readouterr()
+    for bad in ("1.5", "high"):
+        with pytest.raises(SystemExit) as err:
+            cli.main([*argv, "--threshold", bad])
+        assert err.value.code == 2
+        assert "a success rate in [0, 1]" in capsys.readouterr().err
 
 
 def test_cli_rejects_bad_steps(tmp_path: Path, capsys):

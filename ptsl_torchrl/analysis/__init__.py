@@ -7,7 +7,8 @@ imports it. ``recipes/report.py`` is its command line.
   logs of TorchRL's ``CSVLogger``;
 * :mod:`.stats` computes IQM, mean, probability of improvement and performance profiles with
   stratified-bootstrap confidence intervals through rliable (Agarwal et al., NeurIPS 2021);
-* :mod:`.summary` turns runs into curves, step summaries and per-panel method comparisons;
+* :mod:`.summary` turns runs into curves, step summaries, steps to a success threshold, α and
+  entropy trajectories and per-panel method comparisons;
 * :mod:`.report` writes the figures, ``report.md`` and ``report.json``.
 
 The report follows the reporting of the PTSL paper (Sec. IV-C: training curves with
@@ -20,14 +21,20 @@ from __future__ import annotations
 
 from .report import (
     default_machine,
+    format_duration,
     render_markdown,
     report_to_json,
+    write_alpha_entropy_plot,
     write_comparison_plots,
     write_report,
     write_success_plot,
 )
 from .runs import (
+    ALPHA_METRIC,
     CONFIG_FILE,
+    ELAPSED_METRIC,
+    ENTROPY_METRIC,
+    OPTIONAL_METRICS,
     PER_TASK_SUCCESS_PREFIX,
     PROTOCOL_LABELS,
     RUN_META_FILE,
@@ -54,29 +61,40 @@ from .stats import (
     standard_error,
 )
 from .summary import (
+    DEFAULT_THRESHOLD,
     PROFILE_TAUS,
+    TRAIN_CURVE_METRICS,
     Curve,
     GroupReport,
     Improvement,
+    MetricCurve,
     PanelComparison,
     Report,
     StepSummary,
+    ThresholdSummary,
     build_report,
 )
 
 __all__ = [
+    "ALPHA_METRIC",
     "CONFIG_FILE",
     "DEFAULT_RESAMPLES",
+    "DEFAULT_THRESHOLD",
+    "ELAPSED_METRIC",
+    "ENTROPY_METRIC",
+    "OPTIONAL_METRICS",
     "PER_TASK_SUCCESS_PREFIX",
     "PROFILE_TAUS",
     "PROTOCOL_LABELS",
     "RUN_META_FILE",
     "SUCCESS_METRIC",
+    "TRAIN_CURVE_METRICS",
     "AggregateEstimate",
     "Curve",
     "GroupKey",
     "GroupReport",
     "Improvement",
+    "MetricCurve",
     "PanelComparison",
     "Report",
     "ReportError",
@@ -84,10 +102,12 @@ __all__ = [
     "RunMeta",
     "Series",
     "StepSummary",
+    "ThresholdSummary",
     "aggregate_estimates",
     "build_report",
     "default_machine",
     "find_run_dirs",
+    "format_duration",
     "group_runs",
     "interquartile_mean",
     "load_run",
@@ -99,6 +119,7 @@ __all__ = [
     "render_markdown",
     "report_to_json",
     "standard_error",
+    "write_alpha_entropy_plot",
     "write_comparison_plots",
     "write_report",
     "write_success_plot",

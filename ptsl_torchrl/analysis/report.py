@@ -8,7 +8,11 @@
   (IQM and mean with their 95 % stratified-bootstrap intervals), ``improvement_<panel>.png``
   (probability of improvement of every pair of methods, with two or more methods) and
   ``profile_<panel>.png`` (performance profiles), all at each method's final step;
-* ``report.md``: the tables, each number labelled with its evaluation protocol;
+* ``alpha_entropy.png``: SAC's temperature α (log scale) and the policy entropy vs env steps
+  per task, one line per (benchmark, protocol, method) with its min–max band over seeds; only
+  when some run logged ``train/alpha`` or ``train/entropy``;
+* ``report.md``: the tables, each number labelled with its evaluation protocol, among them the
+  steps to a success threshold per seed (with final success and wall time);
 * ``report.json``: the same numbers, machine-readable.
 """
 
@@ -27,20 +31,36 @@ import numpy as np
 
 from ptsl_torchrl.protocols import protocol_label
 
-from .runs import SUCCESS_METRIC, load_runs
+from .runs import ALPHA_METRIC, ELAPSED_METRIC, ENTROPY_METRIC, SUCCESS_METRIC, load_runs
 from .stats import DEFAULT_RESAMPLES
-from .summary import GroupReport, PanelComparison, Report, StepSummary, build_report
+from .summary import (
+    DEFAULT_THRESHOLD,
+    TRAIN_CURVE_METRICS,
+    GroupReport,
+    MetricCurve,
+    PanelComparison,
+    Report,
+    StepSummary,
+    ThresholdSummary,
+    build_report,
+)
 
 __all__ = [
     "default_machine",
+    "format_duration",
     "render_markdown",
     "report_to_json",
+    "write_alpha_entropy_plot",
     "write_comparison_plots",
     "write_report",
     "write_success_plot",
 ]
 
 _CURVE_PNG = "success_curve.png"
+_ALPHA_ENTROPY_PNG = "alpha_entropy.png"
+#: Key of the α / entropy figure in the paths of :func:`write_report`.
+_ALPHA_ENTROPY_KEY = "alpha_entropy"
+_TRAIN_METRIC_LABELS = {ALPHA_METRIC: "α (entropy temperature)", ENTROPY_METRIC: "policy entropy"}
 
 
 def _method_colors(report: Report) -> dict[str, str]:
@@ -92,6 +112,66 @@ def write_success_plot(report: Report, path: str | Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
     fig.suptitle("Mean success ± standard error over seeds", fontsize=10)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    return path
+
+
+def _group_label(rep: GroupReport, n: int) -> str:
+    return f"{rep.key.method}, {rep.key.benchmark}, {rep.key.protocol} (n={n})"
+
+
+def write_alpha_entropy_plot(report: Report, path: str | Path) -> Path | None:
+    """Plots SAC's temperature α and the policy entropy vs env steps per task.
+
+    Two panels, α on a log scale (linear if some value is not positive) and entropy; one line
+    per (benchmark, protocol, method) group, the mean over the seeds that logged the metric,
+    with a min–max band over them when there are several.
+
+    Returns:
+        The written PNG path, or ``None`` (nothing written) when no run logged either metric.
+    """
+    if not any(rep.train_curves for rep in report.groups):
+        return None
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter
+
+    fig = Figure(figsize=(11.0, 4.2), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(TRAIN_CURVE_METRICS), squeeze=False)[0]
+    linestyles = ("-", "--", ":", "-.")
+    for ax, metric in zip(axes, TRAIN_CURVE_METRICS, strict=True):
+        positive = True
+        for i, rep in enumerate(report.groups):
+            mc = rep.train_curves.get(metric)
+            if mc is None:
+                continue
+            color, ls = f"C{i % 10}", linestyles[(i // 10) % len(linestyles)]
+            ax.plot(
+                mc.steps,
+                mc.mean,
+                color=color,
+                linestyle=ls,
+                marker="o" if mc.steps.size == 1 else None,  # a single point has no line
+                label=_group_label(rep, len(mc.seeds)),
+            )
+            if len(mc.seeds) > 1:
+                ax.fill_between(mc.steps, mc.low, mc.high, color=color, alpha=0.2)
+            positive = positive and bool((mc.low > 0).all())
+        if metric == ALPHA_METRIC and positive and ax.lines:
+            ax.set_yscale("log")
+        ax.set_title(f"{_TRAIN_METRIC_LABELS[metric]} ({metric})", fontsize=9)
+        ax.set_xlabel("environment steps per task")
+        ax.set_ylabel(_TRAIN_METRIC_LABELS[metric])
+        ax.xaxis.set_major_formatter(FuncFormatter(_fmt_step_tick))
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7, loc="best")
+        else:
+            ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes)
+    fig.suptitle("Mean over seeds, min–max band", fontsize=10)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=150)
@@ -238,6 +318,25 @@ def _fmt_steps(steps: Sequence[int]) -> str:
     return f"{lo}" if lo == hi else f"{lo}–{hi}"
 
 
+def format_duration(seconds: float | None) -> str:
+    """A wall time for a table: ``"42 s"``, ``"12.3 min"``, ``"2.5 h"``; ``"–"`` for ``None``."""
+    if seconds is None:
+        return "–"
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    if seconds < 3600:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _fmt_first_step(step: int | None) -> str:
+    return "not reached" if step is None else str(step)
+
+
+def _per_seed(seeds: Sequence[int], cells: Sequence[str]) -> str:
+    return ", ".join(f"s{seed}: {cell}" for seed, cell in zip(seeds, cells, strict=True))
+
+
 def render_markdown(
     report: Report,
     *,
@@ -252,7 +351,8 @@ def render_markdown(
         command: the command line that produced the report.
         report_commit: commit of the code that produced the report.
         machine: description of the machine that produced the report.
-        figures: what :func:`write_comparison_plots` wrote, linked by file name (the markdown
+        figures: what :func:`write_comparison_plots` wrote, and ``"alpha_entropy"`` when
+            :func:`write_alpha_entropy_plot` wrote its figure, linked by file name (the markdown
             file is expected next to them).
     """
     figures = figures or {}
@@ -311,6 +411,8 @@ def render_markdown(
                 f"| {s.scores_over or '–'} |"
             )
     lines.append("")
+    lines += _threshold_lines(report)
+    lines += _train_metric_lines(report, figures)
 
     comparisons = {(c.benchmark, c.protocol): c for c in report.comparisons}
     for (benchmark, protocol), reps in report.panels().items():
@@ -319,22 +421,95 @@ def render_markdown(
         lines += _per_task_lines(reps, label)
         lines += _per_seed_lines(reps, label)
 
+    thr = f"{report.threshold:g}"
     lines += [
         "## Runs",
         "",
-        "| benchmark | protocol | method | seed | run | last step | commit | machine | command |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"*Final success*: the run's last logged `{SUCCESS_METRIC}`; *first step ≥ {thr}*: its "
+        f"first eval step with success ≥ {thr}; *wall time*: its last `{ELAPSED_METRIC}` "
+        "(accumulated over resumes; – : not logged).",
+        "",
+        "| benchmark | protocol | method | seed | run | last step | final success "
+        f"| first step ≥ {thr} | wall time | commit | machine | command |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for rep in report.groups:
         for run in rep.runs:
             m = run.meta
             lines.append(
                 f"| {m.benchmark} | {m.protocol_label} | {m.method} | {m.seed} "
-                f"| {_cell(m.run_name)} | {run.success.last_step} "
+                f"| {_cell(m.run_name)} | {run.success.last_step} | {_fmt(run.final_success)} "
+                f"| {_fmt_first_step(run.first_step_reaching(report.threshold))} "
+                f"| {format_duration(run.wall_time_s)} "
                 f"| `{_cell(m.commit)}` | {_cell(m.machine)} | `{_cell(m.command)}` |"
             )
     lines.append("")
     return "\n".join(lines)
+
+
+def _threshold_lines(report: Report) -> list[str]:
+    thr = f"{report.threshold:g}"
+    lines = [
+        f"## Steps to success ≥ {thr}",
+        "",
+        f"Per seed (`s<seed>`): the first eval step (env steps per task) at which "
+        f"`{SUCCESS_METRIC}` ≥ {thr} (*not reached*: never), the success at the seed's last "
+        "eval step (that step in parentheses), and the training wall time (– : not logged).",
+        "",
+        "| method | benchmark | protocol | seeds reaching / seeds | first step ≥ "
+        f"{thr} | final success (step) | wall time |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for rep in report.groups:
+        t = rep.to_threshold
+        first = _per_seed(t.seeds, [_fmt_first_step(s) for s in t.first_steps])
+        final = _per_seed(
+            t.seeds, [f"{v:.3f} ({s})" for v, s in zip(t.final_success, t.final_steps, strict=True)]
+        )
+        wall = _per_seed(t.seeds, [format_duration(w) for w in t.wall_time_s])
+        lines.append(
+            f"| {rep.key.method} | {rep.key.benchmark} | {rep.protocol_label} "
+            f"| {t.reached} / {len(t.seeds)} | {first} | {final} | {wall} |"
+        )
+    lines.append("")
+    return lines
+
+
+def _fmt_final_metric(mc: MetricCurve | None) -> str:
+    if mc is None:
+        return "–"
+    lo, hi = min(mc.final_per_seed), max(mc.final_per_seed)
+    spread = "" if len(mc.seeds) == 1 else f" [{lo:.3g}, {hi:.3g}]"
+    return f"{mc.final_mean:.3g}{spread} (n={len(mc.seeds)}, step {_fmt_steps(mc.final_steps)})"
+
+
+def _train_metric_lines(report: Report, figures: dict[str, Path]) -> list[str]:
+    reps = [rep for rep in report.groups if rep.train_curves]
+    if not reps:
+        return []
+    lines = [
+        "## Entropy temperature α and policy entropy",
+        "",
+        f"`{ALPHA_METRIC}` and `{ENTROPY_METRIC}` (means over each logging interval's updates): "
+        "the final value is the mean over seeds of each seed's last logged value, with the "
+        "[min, max] over seeds and the seeds' last steps.",
+        "",
+    ]
+    path = figures.get(_ALPHA_ENTROPY_KEY)
+    if path is not None:
+        lines += [f"![α and policy entropy vs steps per task]({path.name})", ""]
+    lines += [
+        "| benchmark | protocol | method | final α | final entropy |",
+        "|---|---|---|---|---|",
+    ]
+    for rep in reps:
+        lines.append(
+            f"| {rep.key.benchmark} | {rep.protocol_label} | {rep.key.method} "
+            f"| {_fmt_final_metric(rep.train_curves.get(ALPHA_METRIC))} "
+            f"| {_fmt_final_metric(rep.train_curves.get(ENTROPY_METRIC))} |"
+        )
+    lines.append("")
+    return lines
 
 
 def _comparison_lines(
@@ -484,6 +659,31 @@ def _nan_to_none(x: np.ndarray) -> list[float | None]:
     return [None if math.isnan(v) else float(v) for v in x.tolist()]
 
 
+def _threshold_json(t: ThresholdSummary) -> dict[str, Any]:
+    return {
+        "threshold": t.threshold,
+        "seeds": list(t.seeds),
+        "reached": t.reached,
+        "first_step": list(t.first_steps),
+        "final_step": list(t.final_steps),
+        "final_success": list(t.final_success),
+        "wall_time_s": list(t.wall_time_s),
+    }
+
+
+def _metric_curve_json(mc: MetricCurve) -> dict[str, Any]:
+    return {
+        "seeds": list(mc.seeds),
+        "final_mean": mc.final_mean,
+        "final_per_seed": list(mc.final_per_seed),
+        "final_steps": list(mc.final_steps),
+        "steps": mc.steps.tolist(),
+        "mean": mc.mean.tolist(),
+        "min": mc.low.tolist(),
+        "max": mc.high.tolist(),
+    }
+
+
 def report_to_json(
     report: Report, *, command: str, report_commit: str, machine: str
 ) -> dict[str, Any]:
@@ -498,6 +698,11 @@ def report_to_json(
         "step_unit": "environment steps per task",
         "sem": "std(ddof=1) / sqrt(n_seeds) of per-seed mean success",
         "iqm": "25% trimmed mean over the scores (scores_over: seed x task, or per-seed means)",
+        "threshold": report.threshold,
+        "first_step": f"first eval step with {SUCCESS_METRIC} >= threshold; null: not reached",
+        "wall_time": f"last {ELAPSED_METRIC} in seconds; null: not logged",
+        "train_metrics": "per seed interpolated onto the union of logged steps in the range all "
+        "seeds cover; mean, min and max over the seeds that logged the metric",
         "bootstrap": {
             "kind": "percentile stratified bootstrap over seeds",
             "library": f"rliable {metadata.version('rliable')}",
@@ -522,6 +727,10 @@ def report_to_json(
                         "commit": r.meta.commit,
                         "command": r.meta.command,
                         "machine": r.meta.machine,
+                        "final_step": r.success.last_step,
+                        "final_success": r.final_success,
+                        "first_step_at_threshold": r.first_step_reaching(report.threshold),
+                        "wall_time_s": r.wall_time_s,
                     }
                     for r in rep.runs
                 ],
@@ -532,6 +741,10 @@ def report_to_json(
                 },
                 "final": _summary_json(rep.final),
                 "at_steps": [_summary_json(s) for s in rep.at_steps],
+                "to_threshold": _threshold_json(rep.to_threshold),
+                "train_metrics": {
+                    metric: _metric_curve_json(mc) for metric, mc in rep.train_curves.items()
+                },
                 "warnings": list(rep.warnings),
             }
             for rep in report.groups
@@ -563,6 +776,7 @@ def write_report(
     machine: str | None = None,
     num_resamples: int = DEFAULT_RESAMPLES,
     bootstrap_seed: int = 0,
+    threshold: float = DEFAULT_THRESHOLD,
 ) -> dict[str, Path]:
     """Reads every run at any depth under ``roots`` and writes the report into ``out_dir``.
 
@@ -577,23 +791,32 @@ def write_report(
         machine: description of this machine; defaults to :func:`default_machine`.
         num_resamples: bootstrap resamples of every confidence interval.
         bootstrap_seed: seed of the bootstrap.
+        threshold: success rate of the steps-to-threshold columns and table.
 
     Returns:
         ``{"png": ..., "markdown": ..., "json": ..., "<kind>:<panel>": ...}`` paths, the
-        last ones from :func:`write_comparison_plots`.
+        ``<kind>:<panel>`` ones from :func:`write_comparison_plots`, plus ``"alpha_entropy"``
+        when :func:`write_alpha_entropy_plot` wrote its figure.
 
     Raises:
         ReportError: on any bad or inconsistent input (nothing is written then).
     """
     machine = machine if machine is not None else default_machine()
     report = build_report(
-        load_runs(roots), steps=steps, num_resamples=num_resamples, bootstrap_seed=bootstrap_seed
+        load_runs(roots),
+        steps=steps,
+        num_resamples=num_resamples,
+        bootstrap_seed=bootstrap_seed,
+        threshold=threshold,
     )
     header = {"command": command, "report_commit": report_commit, "machine": machine}
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     png = write_success_plot(report, out_dir / _CURVE_PNG)
-    figures = write_comparison_plots(report, out_dir)
+    figures: dict[str, Path] = write_comparison_plots(report, out_dir)
+    alpha_entropy = write_alpha_entropy_plot(report, out_dir / _ALPHA_ENTROPY_PNG)
+    if alpha_entropy is not None:
+        figures[_ALPHA_ENTROPY_KEY] = alpha_entropy
     md = out_dir / "report.md"
     md.write_text(render_markdown(report, figures=figures, **header))
     js = out_dir / "report.json"

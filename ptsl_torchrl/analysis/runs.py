@@ -9,6 +9,11 @@ A *run directory* is the output folder of one training run (``recipes/train.py``
   every run writes whatever other logger it has. One ``step,value`` line per entry and no header;
   a ``/`` in the metric name becomes a sub-folder (``eval/success_rate/reach-v3.csv``).
 
+Besides the success metrics, a run may log the optional metrics of :data:`OPTIONAL_METRICS`
+(SAC's temperature ``train/alpha``, the policy entropy ``train/entropy`` and the training loop's
+wall time ``time/elapsed_s``); they are kept in :attr:`Run.scalars` when present, and a run
+without them loads all the same.
+
 The step of every metric is the number of environment steps *per task*, the x axis of the
 paper's training curves. Run directories can sit at any depth below the folders given to
 :func:`find_run_dirs`, so one call covers a whole sweep folder.
@@ -35,7 +40,11 @@ from ptsl_torchrl.protocols import (
 )
 
 __all__ = [
+    "ALPHA_METRIC",
     "CONFIG_FILE",
+    "ELAPSED_METRIC",
+    "ENTROPY_METRIC",
+    "OPTIONAL_METRICS",
     "PER_TASK_SUCCESS_PREFIX",
     "PROTOCOL_LABELS",
     "RUN_META_FILE",
@@ -57,6 +66,18 @@ __all__ = [
 SUCCESS_METRIC = "eval/success_rate"
 #: Per-task evaluation success is logged as ``f"{PER_TASK_SUCCESS_PREFIX}{task_name}"``.
 PER_TASK_SUCCESS_PREFIX = SUCCESS_METRIC + "/"
+#: SAC's entropy temperature, mean over the updates of a logging interval (and over tasks).
+ALPHA_METRIC = "train/alpha"
+#: The policy's entropy estimate (mean ``-log pi(a|s)`` of the sampled actions) of SAC's loss.
+ENTROPY_METRIC = "train/entropy"
+#: Wall time of the training loop in seconds, accumulated over resumes.
+ELAPSED_METRIC = "time/elapsed_s"
+#: Metrics read into :attr:`Run.scalars` when a run logged them; none of them is required.
+OPTIONAL_METRICS = (ALPHA_METRIC, ENTROPY_METRIC, ELAPSED_METRIC)
+
+#: Slack of the success-threshold comparison, so that a mean of per-task rates that should be
+#: exactly the threshold (e.g. 9 of 10 tasks for 0.9) is not missed by a rounding error.
+_THRESHOLD_SLACK = 1e-9
 
 
 RUN_META_FILE = "run_meta.json"
@@ -144,6 +165,8 @@ class Run:
         success: the :data:`SUCCESS_METRIC` series.
         task_success: per-task success series keyed by task name, in ``meta.task_names`` order;
             empty when the run logged no per-task success.
+        scalars: the :data:`OPTIONAL_METRICS` the run logged (non-empty series only), keyed by
+            metric name.
     """
 
     path: Path
@@ -151,6 +174,30 @@ class Run:
     config: Path | None
     success: Series
     task_success: Mapping[str, Series]
+    scalars: Mapping[str, Series] = dataclasses.field(default_factory=dict)
+
+    @property
+    def final_success(self) -> float:
+        """The last logged :data:`SUCCESS_METRIC` value."""
+        return float(self.success.values[-1])
+
+    @property
+    def wall_time_s(self) -> float | None:
+        """The last logged :data:`ELAPSED_METRIC` (seconds), ``None`` when not logged."""
+        series = self.scalars.get(ELAPSED_METRIC)
+        return float(series.values[-1]) if series is not None else None
+
+    def first_step_reaching(self, threshold: float) -> int | None:
+        """The first eval step whose :data:`SUCCESS_METRIC` is ``>= threshold``.
+
+        The comparison allows a rounding slack of ``1e-9``: a mean over tasks such as
+        ``0.3 * 3`` counts as reaching ``0.9``.
+
+        Returns:
+            The step, or ``None`` when no logged eval reached the threshold.
+        """
+        hits = np.flatnonzero(self.success.values >= threshold - _THRESHOLD_SLACK)
+        return int(self.success.steps[hits[0]]) if hits.size else None
 
 
 class GroupKey(NamedTuple):
@@ -280,7 +327,7 @@ def read_csv_scalars(scalars_dir: str | Path) -> dict[str, Series]:
 
 
 def load_run(run_dir: str | Path) -> Run:
-    """Loads one run directory: its metadata and its success series from the CSV logs.
+    """Loads one run directory: its metadata, its success series and the optional metrics.
 
     Raises:
         ReportError: no CSV logs, no :data:`SUCCESS_METRIC`, a per-task success for a task not
@@ -320,12 +367,18 @@ def load_run(run_dir: str | Path) -> Run:
             f"(expected {PER_TASK_SUCCESS_PREFIX}<task> for every task in task_names)"
         )
     task_success = {t: logged_tasks[t] for t in meta.task_names} if logged_tasks else {}
+    optional = {
+        name: scalars[name]
+        for name in OPTIONAL_METRICS
+        if name in scalars and scalars[name].steps.size
+    }
     return Run(
         path=run_dir,
         meta=meta,
         config=config if config.is_file() else None,
         success=success,
         task_success=task_success,
+        scalars=optional,
     )
 
 

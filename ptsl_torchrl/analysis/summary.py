@@ -7,6 +7,11 @@ Tables I-III) plus the IQM and mean with stratified-bootstrap confidence interva
 (:mod:`.stats`). Groups of one (benchmark, protocol), a *panel*, are compared at their final
 step: probability of improvement of every pair of methods and performance profiles. Groups of
 different panels are never compared: Meta-World protocols give numbers that are not comparable.
+
+Each group also has its *steps to threshold* (:class:`ThresholdSummary`: per seed, the first eval
+step whose success reaches a threshold, the final success and the wall time; what a single-task
+sanity suite reports) and, when its runs logged them, the trajectories of SAC's temperature and
+policy entropy (:class:`MetricCurve`).
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ import numpy as np
 from ptsl_torchrl.protocols import protocol_label
 
 from .runs import (
+    ALPHA_METRIC,
+    ENTROPY_METRIC,
     PER_TASK_SUCCESS_PREFIX,
     SUCCESS_METRIC,
     GroupKey,
@@ -40,18 +47,26 @@ from .stats import (
 )
 
 __all__ = [
+    "DEFAULT_THRESHOLD",
     "PROFILE_TAUS",
+    "TRAIN_CURVE_METRICS",
     "Curve",
     "GroupReport",
     "Improvement",
+    "MetricCurve",
     "PanelComparison",
     "Report",
     "StepSummary",
+    "ThresholdSummary",
     "build_report",
 ]
 
 #: Success thresholds of the performance profiles.
 PROFILE_TAUS = np.linspace(0.0, 1.0, 21)
+#: Success rate that a run has to reach in the steps-to-threshold summary, by default.
+DEFAULT_THRESHOLD = 0.9
+#: Training metrics whose trajectories the report summarizes, when runs logged them.
+TRAIN_CURVE_METRICS = (ALPHA_METRIC, ENTROPY_METRIC)
 
 ScoresOver = Literal["seed x task", "seed"]
 
@@ -130,8 +145,75 @@ class StepSummary:
 
 
 @dataclass(frozen=True)
+class ThresholdSummary:
+    """When each seed of a group first reached a success threshold, and where it ended.
+
+    Attributes:
+        threshold: the success rate to reach.
+        seeds: the group's seeds, in increasing order.
+        first_steps: per seed, the first eval step with success ``>= threshold``; ``None`` for a
+            seed that never reached it.
+        final_steps: per seed, its last eval step.
+        final_success: per seed, its success at its last eval step.
+        wall_time_s: per seed, its training wall time in seconds (last ``time/elapsed_s``);
+            ``None`` where the run did not log it.
+    """
+
+    threshold: float
+    seeds: tuple[int, ...]
+    first_steps: tuple[int | None, ...]
+    final_steps: tuple[int, ...]
+    final_success: tuple[float, ...]
+    wall_time_s: tuple[float | None, ...]
+
+    @property
+    def reached(self) -> int:
+        """How many seeds reached the threshold."""
+        return sum(step is not None for step in self.first_steps)
+
+
+@dataclass(frozen=True)
+class MetricCurve:
+    """One training metric of a group over env steps per task: mean and range over seeds.
+
+    Seeds log training metrics at their own steps, so each seed's values are linearly
+    interpolated onto the union of the logged steps within the range that every seed covers.
+
+    Attributes:
+        metric: the metric name (e.g. ``train/alpha``).
+        seeds: the seeds that logged the metric (a subset of the group's seeds).
+        steps: shape ``(K,)``, env steps per task.
+        mean: shape ``(K,)``, mean over ``seeds``.
+        low: shape ``(K,)``, minimum over ``seeds``.
+        high: shape ``(K,)``, maximum over ``seeds``.
+        final_steps: per seed of ``seeds``, its last logged step of the metric.
+        final_per_seed: per seed of ``seeds``, its value at that step.
+    """
+
+    metric: str
+    seeds: tuple[int, ...]
+    steps: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    final_steps: tuple[int, ...]
+    final_per_seed: tuple[float, ...]
+
+    @property
+    def final_mean(self) -> float:
+        """Mean over seeds of each seed's last logged value."""
+        return float(np.mean(self.final_per_seed))
+
+
+@dataclass(frozen=True)
 class GroupReport:
-    """Everything the report says about one (benchmark, protocol, method) group."""
+    """Everything the report says about one (benchmark, protocol, method) group.
+
+    Attributes:
+        to_threshold: the steps-to-threshold summary of the group's seeds.
+        train_curves: metric name -> :class:`MetricCurve`, for the :data:`TRAIN_CURVE_METRICS`
+            that some seed of the group logged.
+    """
 
     key: GroupKey
     runs: tuple[Run, ...]
@@ -139,6 +221,8 @@ class GroupReport:
     curve: Curve
     final: StepSummary
     at_steps: tuple[StepSummary, ...]
+    to_threshold: ThresholdSummary
+    train_curves: Mapping[str, MetricCurve] = field(default_factory=dict)
     warnings: tuple[str, ...] = field(default=())
 
     @property
@@ -194,13 +278,15 @@ class PanelComparison:
 
 @dataclass(frozen=True)
 class Report:
-    """All groups and panel comparisons of a report, with the bootstrap settings used."""
+    """All groups and panel comparisons of a report, with the bootstrap settings and the
+    success threshold used."""
 
     groups: tuple[GroupReport, ...]
     comparisons: tuple[PanelComparison, ...]
     num_resamples: int
     bootstrap_seed: int
     confidence: float = 0.95
+    threshold: float = DEFAULT_THRESHOLD
 
     @property
     def runs(self) -> tuple[Run, ...]:
@@ -237,6 +323,41 @@ def _curve(runs: Sequence[Run]) -> Curve:
         else np.full(common.shape, math.nan)
     )
     return Curve(steps=common, mean=table.mean(axis=0), sem=sem)
+
+
+def _to_threshold(runs: Sequence[Run], threshold: float) -> ThresholdSummary:
+    return ThresholdSummary(
+        threshold=threshold,
+        seeds=tuple(r.meta.seed for r in runs),
+        first_steps=tuple(r.first_step_reaching(threshold) for r in runs),
+        final_steps=tuple(r.success.last_step for r in runs),
+        final_success=tuple(r.final_success for r in runs),
+        wall_time_s=tuple(r.wall_time_s for r in runs),
+    )
+
+
+def _metric_curve(runs: Sequence[Run], metric: str) -> MetricCurve | None:
+    # None when no seed logged the metric, or when the seeds' logged ranges do not overlap.
+    logged = [(r.meta.seed, r.scalars[metric]) for r in runs if metric in r.scalars]
+    if not logged:
+        return None
+    start = max(int(s.steps[0]) for _, s in logged)
+    stop = min(int(s.steps[-1]) for _, s in logged)
+    if start > stop:
+        return None
+    union = np.unique(np.concatenate([s.steps for _, s in logged]))
+    grid = union[(union >= start) & (union <= stop)]
+    table = np.stack([np.interp(grid, s.steps, s.values) for _, s in logged])  # [n_seeds, K]
+    return MetricCurve(
+        metric=metric,
+        seeds=tuple(seed for seed, _ in logged),
+        steps=grid,
+        mean=table.mean(axis=0),
+        low=table.min(axis=0),
+        high=table.max(axis=0),
+        final_steps=tuple(s.last_step for _, s in logged),
+        final_per_seed=tuple(float(s.values[-1]) for _, s in logged),
+    )
 
 
 def _summarize(
@@ -322,6 +443,7 @@ def build_report(
     num_resamples: int = DEFAULT_RESAMPLES,
     bootstrap_seed: int = 0,
     confidence: float = 0.95,
+    threshold: float = DEFAULT_THRESHOLD,
 ) -> Report:
     """Groups runs and computes every curve, step summary and panel comparison.
 
@@ -335,6 +457,7 @@ def build_report(
         num_resamples: bootstrap resamples of every confidence interval.
         bootstrap_seed: seed of the bootstrap; the same runs and seed give the same report.
         confidence: coverage of the confidence intervals.
+        threshold: success rate of the steps-to-threshold summary, in ``[0, 1]``.
 
     Returns:
         The :class:`Report`, groups sorted by (benchmark, protocol, method).
@@ -342,6 +465,8 @@ def build_report(
     for s in steps:
         if s is not None and (not isinstance(s, int) or s < 0):
             raise ReportError(f"steps must be non-negative integers or None (final), got {s!r}")
+    if not (isinstance(threshold, int | float) and 0.0 <= threshold <= 1.0):
+        raise ReportError(f"threshold must be a success rate in [0, 1], got {threshold!r}")
     kw = {
         "num_resamples": num_resamples,
         "bootstrap_seed": bootstrap_seed,
@@ -361,6 +486,16 @@ def build_report(
                 f"step {int(curve.steps[0])}"
             )
         final = _summarize(members, None, tasks, curve, **kw)
+        train_curves = {}
+        for metric in TRAIN_CURVE_METRICS:
+            mc = _metric_curve(members, metric)
+            if mc is not None:
+                train_curves[metric] = mc
+            elif any(metric in r.scalars for r in members):
+                warnings.append(
+                    f"{key.method} on {key.benchmark} ({key.protocol}): the seeds' {metric} "
+                    "logs cover no common step range; no mean trajectory"
+                )
         groups.append(
             GroupReport(
                 key=key,
@@ -372,6 +507,8 @@ def build_report(
                     final if s is None else _summarize(members, s, tasks, curve, **kw)
                     for s in steps
                 ),
+                to_threshold=_to_threshold(members, float(threshold)),
+                train_curves=train_curves,
                 warnings=tuple(warnings),
             )
         )
@@ -381,4 +518,5 @@ def build_report(
         num_resamples=num_resamples,
         bootstrap_seed=bootstrap_seed,
         confidence=confidence,
+        threshold=float(threshold),
     )
