@@ -148,12 +148,14 @@ def build_case(
         loss_function="l2",
     )
     loss.make_value_estimator(gamma=0.99)
+    compiled = mode == "compiled"
     update = make_sac_update(
         loss,
-        make_sac_optimizers(loss),
+        make_sac_optimizers(loss, compile=compiled),
         make_target_updater(loss, tau=0.005, tau_encoder=0.05),
         order=order,
-        compile=mode == "compiled",
+        compile=compiled,
+        warmup=1,
     )
     batch = make_batch(preset, batch_size, device, grouped=grouped)
     return _Case(preset, mode, num_params, update, batch)

@@ -233,6 +233,8 @@ SCHEMA: dict[str, Any] = {
         "utd_ratio": positive_number,
         "env_steps_per_batch": positive_int,
         "compile": boolean,
+        "cudagraphs": boolean,
+        "compile_warmup": non_negative_int,
     },
     "logger": {
         "backend": choice("wandb", "csv"),
@@ -334,10 +336,13 @@ def validate_config(cfg: DictConfig) -> list[str]:
     Checks every key and value of every section (:data:`SCHEMA`): the env (benchmark / task
     names, goals, episode length, protocol), the model (architecture name, keyword names and
     values of its builder, D < H for PTSL, the embedding file and its contents), the algorithm
-    (finite positive rates, batch size divisible by T for task-balanced batches), the device,
+    (finite positive rates, batch size divisible by T for task-balanced batches, CUDA graphs only
+    on a CUDA device), the device,
     seed and threads, and the schedule (checkpoints at episode boundaries, so that a resumed
     run continues exactly).
     """
+    import torch
+
     from ptsl_torchrl.envs import benchmark_task_names
     from ptsl_torchrl.envs.metaworld import MAX_PATH_LENGTH
 
@@ -355,6 +360,16 @@ def validate_config(cfg: DictConfig) -> list[str]:
         raise ConfigError(
             f"algo.batch_size={algo.batch_size} is not divisible by the number of tasks "
             f"({num_tasks}), which task-balanced batches need"
+        )
+    if algo.cudagraphs and torch.device(cfg.device).type != "cuda":
+        raise ConfigError(
+            f"algo.cudagraphs=true needs device=cuda (CUDA graphs record CUDA kernels), got "
+            f"device={cfg.device!r}: use algo.cudagraphs=false, or algo.compile=true alone"
+        )
+    if algo.cudagraphs and algo.sampler != "task_balanced":
+        raise ConfigError(
+            f"algo.cudagraphs=true needs algo.sampler=task_balanced, got {algo.sampler!r}: the "
+            "recorded update takes the per-task layers' grouped path without checking the ids"
         )
     if algo.buffer_size < num_tasks:
         raise ConfigError(f"algo.buffer_size must be >= the number of tasks ({num_tasks})")

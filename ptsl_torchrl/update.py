@@ -9,25 +9,50 @@ move. No term is computed twice: the critic loss, the actor loss and the α loss
 pieces of :class:`~ptsl_torchrl.objectives.MultiTaskSACLoss`, called one after the other.
 ``order="joint"`` is TorchRL's usual alternative (one forward, the three losses summed, one
 backward, all optimizers step), where the actor sees the critic from before its step.
+
+``compile=True`` hands the whole update function to ``torch.compile``: the losses and their
+backward graphs (AOTAutograd), the three optimizer steps (traced as foreach Adam, which
+inductor fuses; the fused Adam kernel is not traced) and the soft target update. Dynamo splits
+it at each ``backward()`` call and around each optimizer step (torch's own graph breaks), so it
+runs as a few compiled graphs. ``cudagraphs=True`` (CUDA only) records the update, compiled or
+not, once into a CUDA graph with :class:`tensordict.nn.CudaGraphModule` and replays it at every
+later call, which removes the per-kernel launch cost. Both start after ``warmup`` eager updates;
+the one-time cost of compiling / recording is measured (:attr:`SACUpdate.compile_seconds`).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Literal, NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import CudaGraphModule
 from torch import nn
 from torch.optim import Adam, Optimizer
 from torchrl.objectives import SoftUpdate
 
+from ptsl_torchrl.modules import assume_task_grouped
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 
-__all__ = ["ORDERS", "SACOptimizers", "make_sac_optimizers", "make_sac_update"]
+__all__ = [
+    "CUDAGRAPH_WARMUP",
+    "ORDERS",
+    "SACOptimizers",
+    "SACUpdate",
+    "make_sac_optimizers",
+    "make_sac_update",
+]
 
 UpdateOrder = Literal["sequential", "joint"]
 ORDERS: tuple[str, ...] = ("sequential", "joint")
+#: Calls of the compiled (or eager) function that :class:`~tensordict.nn.CudaGraphModule` runs
+#: on a side stream before it records the graph, at the next call: the compiler's first call and
+#: its possible recompile are done by then.
+CUDAGRAPH_WARMUP = 3
+#: Adam's implementation flags: kept from the optimizer when a checkpoint's state is loaded.
+_IMPLEMENTATION = ("fused", "foreach", "capturable")
 
 
 class SACOptimizers(NamedTuple):
@@ -54,10 +79,25 @@ class SACOptimizers(NamedTuple):
         return {name: opt.state_dict() for name, opt in self._asdict().items() if opt is not None}
 
     def load_state_dict(self, state_dict: dict[str, dict]) -> None:
-        """Restores what :meth:`state_dict` returned."""
+        """Restores what :meth:`state_dict` returned.
+
+        The implementation (fused, foreach, capturable) stays this optimizer's, not the saved
+        one's: a run continued with ``compile`` or ``cudagraphs`` switched on or off keeps the
+        optimizer those need, and the step counts move to the parameters' device where a fused
+        or capturable Adam reads them.
+        """
         for name, opt in self._asdict().items():
-            if opt is not None:
-                opt.load_state_dict(state_dict[name])
+            if opt is None:
+                continue
+            flags = [{k: g[k] for k in _IMPLEMENTATION if k in g} for g in opt.param_groups]
+            opt.load_state_dict(state_dict[name])
+            for group, own in zip(opt.param_groups, flags, strict=True):
+                group.update(own)
+                if group.get("fused") or group.get("capturable"):
+                    for param in group["params"]:
+                        state = opt.state.get(param, {})
+                        if torch.is_tensor(state.get("step")):
+                            state["step"] = state["step"].to(param.device, torch.float32)
 
 
 def _trainable(params: TensorDictBase) -> list[nn.Parameter]:
@@ -72,6 +112,8 @@ def make_sac_optimizers(
     alpha_lr: float = 3e-4,
     betas: tuple[float, float] = (0.9, 0.999),
     fused: bool | None = None,
+    compile: bool = False,
+    capturable: bool = False,
 ) -> SACOptimizers:
     """Adam optimizers for the actor, the critic and the temperatures (paper setting: 3e-4 each).
 
@@ -94,7 +136,13 @@ def make_sac_optimizers(
         alpha_lr: learning rate of ``log_alpha``.
         betas: Adam's betas, for all three.
         fused: use Adam's fused implementation; ``None`` (default) fuses when every parameter is
-            a floating-point tensor on a device that has the fused kernel (CPU, CUDA).
+            a floating-point tensor on a device that has the fused kernel (CPU, CUDA), and
+            ``compile`` is false.
+        compile: the steps will run inside ``torch.compile``: Adam's foreach implementation,
+            which the compiler traces and fuses (it does not trace the fused kernel, which
+            would run outside the compiled graphs).
+        capturable: Adam keeps its step counts on the parameters' device and never reads them
+            on the host, as a CUDA graph needs (``cudagraphs``).
 
     Returns:
         The three optimizers (``alpha`` is ``None`` when the loss has ``fixed_alpha=True``).
@@ -112,9 +160,12 @@ def make_sac_optimizers(
     if isinstance(loss.log_alpha, nn.Parameter):
         groups["alpha"] = ([loss.log_alpha], alpha_lr)
     if fused is None:
-        fused = all(_fusable(p) for params, _ in groups.values() for p in params)
+        fused = not compile and all(_fusable(p) for params, _ in groups.values() for p in params)
+    foreach = True if compile and not fused else None
     optimizers = {
-        name: Adam(params, lr=lr, betas=betas, fused=bool(fused))
+        name: Adam(
+            params, lr=lr, betas=betas, fused=bool(fused), foreach=foreach, capturable=capturable
+        )
         for name, (params, lr) in groups.items()
     }
     return SACOptimizers(
@@ -134,7 +185,9 @@ def make_sac_update(
     order: UpdateOrder = "sequential",
     compile: bool = False,
     compile_mode: str | None = None,
-) -> Callable[[TensorDictBase], TensorDictBase]:
+    cudagraphs: bool = False,
+    warmup: int = 0,
+) -> SACUpdate:
     """Builds ``update(batch) -> metrics``, one gradient step of everything.
 
     Args:
@@ -145,19 +198,45 @@ def make_sac_update(
     Keyword Args:
         order: ``"sequential"`` (paper's code: critic step, then actor loss with the new critic,
             then α) or ``"joint"`` (one backward of the summed losses).
-        compile: wrap the update in ``torch.compile`` (worth it on a GPU; slower on small CPUs).
+        compile: wrap the whole update in ``torch.compile`` (worth it on a GPU; slower on small
+            CPUs). Build the optimizers with ``make_sac_optimizers(..., compile=True)`` so that
+            their steps are compiled too.
         compile_mode: ``mode`` passed to ``torch.compile``.
+        cudagraphs: record the update (compiled or not) into a CUDA graph and replay it
+            (:class:`tensordict.nn.CudaGraphModule`); needs CUDA parameters and optimizers built
+            with ``capturable=True``. Every batch must then have the same shape and device, and
+            be task-grouped (a task-balanced sample): the recorded update takes the per-task
+            layers' grouped path without checking the ids (:func:`~ptsl_torchrl.modules.
+            assume_task_grouped`).
+        warmup: eager updates before the compiled / recorded function takes over (they also
+            create the optimizers' state, so that the compiler sees it from its first call).
 
     Returns:
-        A callable taking a batch (batch size ``[B]``, keys of :class:`MultiTaskSACLoss`) and
-        returning a detached tensordict of batch size ``[]`` with the loss's output keys. It
-        does not synchronise: reading a value (``.item()``) does.
+        A :class:`SACUpdate`: a callable taking a batch (batch size ``[B]``, keys of
+        :class:`MultiTaskSACLoss`) and returning a detached tensordict of batch size ``[]``
+        with the loss's output keys. It does not synchronise: reading a value (``.item()``)
+        does.
 
     Raises:
-        ValueError: unknown ``order``.
+        ValueError: unknown ``order``, negative ``warmup``, ``cudagraphs`` with parameters that
+            are not on a CUDA device or optimizers that are not capturable.
     """
     if order not in ORDERS:
         raise ValueError(f"order must be one of {ORDERS}, got {order!r}.")
+    if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+        raise ValueError(f"warmup must be a non-negative integer, got {warmup!r}.")
+    device = next(iter(loss.parameters())).device
+    if cudagraphs:
+        if device.type != "cuda":
+            raise ValueError(
+                f"cudagraphs=True needs the loss's parameters on a CUDA device, not {device}."
+            )
+        for optimizer in optimizers:
+            if optimizer is not None and not all(g["capturable"] for g in optimizer.param_groups):
+                raise ValueError(
+                    "cudagraphs=True needs capturable optimizers: "
+                    "make_sac_optimizers(..., capturable=True)."
+                )
 
     def sequential(batch: TensorDictBase) -> TensorDictBase:
         task_id = loss.task_ids(batch)
@@ -206,6 +285,74 @@ def make_sac_update(
         return out.detach()
 
     step = sequential if order == "sequential" else joint
+    fast, ready_after = step, 0
     if compile:
-        step = torch.compile(step, mode=compile_mode)
-    return step
+        fast, ready_after = torch.compile(step, mode=compile_mode), 1
+    if cudagraphs:
+        inner = fast
+
+        def task_grouped(batch: TensorDictBase) -> TensorDictBase:
+            # a graph holds no host read of the ids' layout: the batches are task-balanced
+            with assume_task_grouped():
+                return inner(batch)
+
+        fast = CudaGraphModule(task_grouped, in_keys=[], out_keys=[], warmup=CUDAGRAPH_WARMUP)
+        ready_after = CUDAGRAPH_WARMUP
+    return SACUpdate(
+        step, fast, warmup=warmup if ready_after else 0, ready_after=ready_after, device=device
+    )
+
+
+class SACUpdate:
+    """``update(batch) -> metrics``: eager for ``warmup`` calls, then the fast function.
+
+    Built by :func:`make_sac_update`.
+
+    Attributes:
+        compile_seconds: wall time of the fast function's first ``ready_after`` calls (the
+            compile, and for a CUDA graph its side-stream calls and the recording), device
+            synchronised at both ends; ``None`` until they have run, and always ``None`` for an
+            eager update.
+        calls: updates done so far.
+    """
+
+    def __init__(
+        self,
+        eager: Callable[[TensorDictBase], TensorDictBase],
+        fast: Callable[[TensorDictBase], TensorDictBase],
+        *,
+        warmup: int,
+        ready_after: int,
+        device: torch.device | None = None,
+    ) -> None:
+        self.eager, self.fast, self.device = eager, fast, device
+        self.warmup, self.ready_after = warmup, ready_after
+        self.compile_seconds: float | None = None
+        self.calls = 0
+        self._pending = 0.0
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the fast function differs from the eager one (compile or CUDA graph)."""
+        return self.ready_after > 0
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        index = self.calls - self.warmup  # calls of the fast function before this one
+        self.calls += 1
+        if index < 0:
+            return self.eager(batch)
+        if index >= self.ready_after:
+            return self.fast(batch)
+        _synchronize(self.device)
+        start = time.perf_counter()
+        out = self.fast(batch)
+        _synchronize(self.device)
+        self._pending += time.perf_counter() - start
+        if index == self.ready_after - 1:
+            self.compile_seconds = self._pending
+        return out
+
+
+def _synchronize(device: torch.device | None) -> None:
+    if device is not None and device.type == "cuda":
+        torch.cuda.synchronize(device)

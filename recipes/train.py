@@ -117,7 +117,12 @@ def _run(
     actor, loss = make_agent(cfg, train_env)
     target_updater = make_target_updater(loss, tau=algo.tau, tau_encoder=algo.tau_encoder)
     optimizers = make_sac_optimizers(
-        loss, actor_lr=algo.actor_lr, critic_lr=algo.critic_lr, alpha_lr=algo.alpha_lr
+        loss,
+        actor_lr=algo.actor_lr,
+        critic_lr=algo.critic_lr,
+        alpha_lr=algo.alpha_lr,
+        compile=algo.compile,
+        capturable=algo.cudagraphs,
     )
     update = make_sac_update(
         loss,
@@ -125,7 +130,10 @@ def _run(
         target_updater,
         order=algo.update_order,
         compile=algo.compile,
+        cudagraphs=algo.cudagraphs,
+        warmup=algo.compile_warmup,
     )
+    compile_s: float | None = None  # the one-time compile / graph-recording cost, once known
 
     # ---- replay buffer
     replay_buffer = make_replay_buffer(
@@ -257,6 +265,10 @@ def _run(
                 with timeit("time/update"):
                     losses.add(update(sample))
             counters["updates"] += n_updates
+            if compile_s is None and update.compile_seconds is not None:
+                compile_s = update.compile_seconds
+                logger.log({"time/compile_s": compile_s}, step)
+                bar.write(f"compiled update ready: its first call took {compile_s:.1f} s")
 
         if step % cfg.logger.log_every < steps_per_batch and losses:
             train_metrics = losses.pop_means(step, ckpt_path)
@@ -312,6 +324,7 @@ def _run(
         "stopped_by": stopped_by,
         "exit_code": stop.exit_code if stopped_by else 0,
         **train_metrics,
+        "time/compile_s": compile_s,
         "loss": loss,
     }
 

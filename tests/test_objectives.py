@@ -514,21 +514,98 @@ def test_optimizer_state_round_trip() -> None:
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_compiled_update_matches_eager() -> None:
+    """The whole update compiled (foreach Adam traced) after one eager update, against eager
+    (fused Adam): same losses at every step and the same parameters after."""
+    torch.compiler.reset()
     batch = _batch(BALANCED)
     results = []
     for compile in (False, True):
         loss = _make_loss()
         update = make_sac_update(
-            loss, make_sac_optimizers(loss), SoftUpdate(loss, tau=0.005), compile=compile
+            loss,
+            make_sac_optimizers(loss, compile=compile),
+            SoftUpdate(loss, tau=0.005),
+            compile=compile,
+            warmup=1,
         )
         torch.manual_seed(9)
-        metrics = [update(batch) for _ in range(2)]
-        results.append((metrics, _flat(loss.actor_network_params)))
-    (eager, eager_actor), (compiled, compiled_actor) = results
+        metrics = [update(batch) for _ in range(3)]
+        assert (update.compile_seconds is not None) == compile
+        results.append((metrics, torch.cat([p.detach().flatten() for p in loss.parameters()])))
+    (eager, eager_params), (compiled, compiled_params) = results
     for m_eager, m_compiled in zip(eager, compiled, strict=True):
         for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
             torch.testing.assert_close(m_compiled[key], m_eager[key], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(compiled_actor, eager_actor, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(compiled_params, eager_params, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need CUDA")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@pytest.mark.parametrize("compile", [False, True])
+def test_cuda_graph_update_matches_eager(compile: bool) -> None:
+    """The update recorded into a CUDA graph (tensordict's CudaGraphModule), compiled or not,
+    against the eager update on the same device: same losses and parameters."""
+    from ptsl_torchrl.update import CUDAGRAPH_WARMUP
+
+    torch.compiler.reset()
+    device = torch.device("cuda")
+    batch = _batch(BALANCED).to(device)
+    steps = CUDAGRAPH_WARMUP + 4  # warm-up calls, the recording, then replays
+    results = []
+    for graphed in (False, True):
+        loss = _make_loss().to(device)
+        update = make_sac_update(
+            loss,
+            make_sac_optimizers(loss, compile=compile and graphed, capturable=graphed),
+            SoftUpdate(loss, tau=0.005),
+            compile=compile and graphed,
+            cudagraphs=graphed,
+            warmup=1,
+        )
+        torch.manual_seed(9)
+        metrics = [update(batch.clone()) for _ in range(steps)]
+        assert (update.compile_seconds is not None) == graphed
+        results.append((metrics, torch.cat([p.detach().flatten() for p in loss.parameters()])))
+    (eager, eager_params), (graphed, graphed_params) = results
+    for m_eager, m_graphed in zip(eager, graphed, strict=True):
+        for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+            assert torch.isfinite(m_graphed[key])
+            if not compile:  # inductor draws its own random numbers: equal only in law
+                torch.testing.assert_close(m_graphed[key], m_eager[key], rtol=1e-4, atol=1e-5)
+    if not compile:
+        torch.testing.assert_close(graphed_params, eager_params, rtol=1e-4, atol=1e-5)
+
+
+def test_update_warmup_runs_eager_then_times_the_first_fast_calls() -> None:
+    from ptsl_torchrl.update import SACUpdate
+
+    calls: list[str] = []
+    update = SACUpdate(
+        lambda batch: calls.append("eager"),
+        lambda batch: calls.append("fast"),
+        warmup=2,
+        ready_after=2,
+    )
+    for _ in range(3):
+        update(None)
+    assert calls == ["eager", "eager", "fast"] and update.compile_seconds is None
+    update(None)
+    assert update.compile_seconds is not None and update.compile_seconds >= 0
+    update(None)
+    assert calls == ["eager", "eager", "fast", "fast", "fast"]
+
+
+def test_update_rejects_bad_warmup_and_cuda_graphs_off_cuda() -> None:
+    loss = _make_loss()
+    optimizers = make_sac_optimizers(loss)
+    target = SoftUpdate(loss, tau=0.005)
+    with pytest.raises(ValueError, match="warmup must be a non-negative integer"):
+        make_sac_update(loss, optimizers, target, compile=True, warmup=-1)
+    with pytest.raises(ValueError, match="needs the loss's parameters on a CUDA device"):
+        make_sac_update(loss, optimizers, target, cudagraphs=True)
+    assert make_sac_update(loss, optimizers, target, warmup=3).compile_seconds is None
 
 
 # ----------------------------------------------------------------------------------------------

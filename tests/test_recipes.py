@@ -149,6 +149,14 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
         ("checkpoint_every=15", "episode"),
         ("model.task_embeddings_path=/no/such/file.json", "no such file"),
         ("env.goals=random", "resample"),
+        ("algo.compile_warmup=-1", "compile_warmup"),
+        ("algo.compile_warmup=true", "compile_warmup"),
+        ("algo.cudagraphs=yes", "algo.cudagraphs"),
+        pytest.param(
+            "algo.cudagraphs=true",
+            "needs device=cuda",
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="device=cpu is the default"),
+        ),
     ],
 )
 def test_invalid_override_raises_with_message(tmp_path, override, match, monkeypatch):
@@ -187,3 +195,19 @@ def test_time_budget_stops_with_a_last_evaluation(tmp_path):
     scalars = next((run_dir / "csv").iterdir()) / "scalars"
     steps = [s for s, _ in read_csv(scalars / "eval" / "success_rate.csv")]
     assert steps[0] == 0 and steps[-1] == out["env_steps"]
+
+
+@pytest.mark.slow  # compiles the update
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_compiled_run_logs_its_compile_time(tmp_path, capsys):
+    torch.compiler.reset()
+    run_dir = tmp_path / "run"
+    cfg = small_mtsac(run_dir, "algo.compile=true", "algo.compile_warmup=2", "eval_every=0")
+    out = train_recipe.train(cfg)
+    assert out["updates"] == 30 and math.isfinite(out["train/loss_qvalue"])
+    assert out["time/compile_s"] > 0
+    assert "compiled update ready" in capsys.readouterr().out
+    scalars = next((run_dir / "csv").iterdir()) / "scalars"
+    # logged once, at the step of the first compiled update (random phase 10, 2 eager updates)
+    assert [s for s, _ in read_csv(scalars / "time" / "compile_s.csv")] == [13]

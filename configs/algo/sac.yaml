@@ -27,4 +27,13 @@ random_phase_burst: false
 utd_ratio: 1.0
 # Vector-env steps per collector batch (updates are done after each batch).
 env_steps_per_batch: 1
+# torch.compile the whole update (losses, backward, the three Adam steps, the target update).
+# Worth it on a GPU; on a small CPU the compile takes a minute and the update is not faster.
 compile: false
+# Record the update (compiled or not) into a CUDA graph and replay it (tensordict's
+# CudaGraphModule): no per-kernel launch cost. Needs device=cuda; Adam is then capturable.
+cudagraphs: false
+# Eager updates before the compiled / graphed update takes over (ignored when both are off).
+# They also create Adam's state, so the compiler sees it from its first call (no recompile).
+# The one-time compile cost is logged once as time/compile_s.
+compile_warmup: 1

@@ -22,6 +22,7 @@ from ptsl_torchrl.modules.care import CAREEncoder, CARETaskEncoder
 from ptsl_torchrl.modules.heads import MultiHeadMLP
 from ptsl_torchrl.modules.layers import (
     BatchedLinear,
+    assume_task_grouped,
     by_task_layout,
     grouped_task_ids,
     is_task_grouped,
@@ -50,6 +51,7 @@ __all__ = [
     "SoftModularizedMLP",
     "TaskLinear",
     "TaskOneHot",
+    "assume_task_grouped",
     "by_task_layout",
     "grouped_task_ids",
     "is_task_grouped",

@@ -206,3 +206,18 @@ def test_mtrl_multi_head_variant_has_its_parameter_count():
 def test_per_task_hidden_layers_need_a_trunk():
     with pytest.raises(ValueError, match="num_layers >= 1"):
         MultiHeadMLP(in_dim=6, hidden_dim=8, num_layers=0, out_dim=3, num_tasks=2, task_layers=2)
+
+
+def test_assume_task_grouped_skips_the_check_within_its_block():
+    from ptsl_torchrl.modules import assume_task_grouped, by_task_layout
+
+    shuffled = torch.tensor([1, 0, 0, 1])
+
+    def pick(ids: torch.Tensor) -> str:
+        return by_task_layout(ids, 2, lambda: "grouped", lambda: "general", ())
+
+    assert pick(shuffled) == "general"
+    with assume_task_grouped():
+        assert pick(shuffled) == "grouped"
+        assert pick(torch.tensor([0, 1, 0])) == "general"  # 3 rows: not a multiple of T
+    assert pick(shuffled) == "general"
