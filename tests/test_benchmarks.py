@@ -4,6 +4,7 @@ the helpers whose results the benchmarks rely on."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 import sys
 from pathlib import Path
@@ -89,3 +90,40 @@ def test_split_ratios_leave_out_rounds_without_a_positive_base():
     module = _load("module_throughput")
     assert module._median_ratio([2.0, 3.0, 5.0], [1.0, 0.0, -1.0]) == 2.0
     assert math.isnan(module._median_ratio([1.0], [0.0]))
+
+
+def test_train_benchmark_runs(tmp_path, capsys):
+    """The real training loop, timed at a tiny size: one arm, results as JSON and markdown."""
+    module = _load("train_throughput")
+    out = tmp_path / "tt.json"
+    argv = ["--quick", "--tiny", "--methods", "mtsac", "--collectors", "serial"]
+    assert module.main([*argv, "--updates", "eager", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    (run,) = result["runs"]
+    assert run["arm"] == ["MT10", "mtsac", "serial", "eager"]
+    assert run["sps"] > 0 and run["setup_s"] >= 0 and run["compile_s"] is None
+    assert run["updates"] == 5 + 10  # warm-up and measured steps, one update each
+    assert "| MT10 | mtsac | serial | eager | 1 |" in out.with_suffix(".md").read_text()
+    assert "steps/s" in capsys.readouterr().out
+
+
+def test_train_benchmark_ratios_are_paired_by_round():
+    module = _load("train_throughput")
+    arms = [("MT10", "mtsac", c, u) for c in ("serial", "async") for u in ("eager", "compiled")]
+    rates = {("serial", "eager"): [10, 20], ("serial", "compiled"): [15, 20]}
+    rates |= {("async", "eager"): [30, 40], ("async", "compiled"): [30, 80]}
+    runs = [
+        {"round": k, "arm": list(arm), "sps": rates[arm[2:]][k], "compile_s": None}
+        | {"setup_s": 1.0, "warm_s": 1.0}
+        for arm in arms
+        for k in range(2)
+    ]
+    summary, ratios = module.summarize(runs, arms)
+    assert [row["sps"] for row in summary] == [15, 17.5, 35, 55]
+    assert summary[0]["projected_full_run_h"] == pytest.approx(1e6 / 15 / 3600)
+    got = {(r["arm"], r["ratio"]): r["per_round"] for r in ratios}
+    assert got[("async/eager", "async/serial")] == [3.0, 2.0]
+    assert got[("async/compiled", "async/serial")] == [2.0, 4.0]
+    assert got[("serial/compiled", "compiled/eager")] == [1.5, 1.0]
+    assert got[("async/compiled", "compiled/eager")] == [1.0, 2.0]
+    assert [r["median"] for r in ratios if r["arm"] == "async/compiled"] == [3.0, 1.5]
