@@ -1,19 +1,23 @@
 #!/usr/bin/env bash
-# GPU check, sized to finish within 10 minutes on a one-GPU machine:
+# GPU check, sized to finish within 10 minutes on a one-GPU machine (16 cores):
 #   1. install the package (offline from a wheel folder when the machine has no network);
-#   2. time one full SAC update per architecture, eager and torch.compile'd;
-#   3. time the module step (forward + backward of actor + twin critics) per architecture,
-#      with the critics vmapped as SACLoss runs them, and split into fixed and per-row cost;
-#   4. train CARE+PTSL on MT10 (paper protocol) for as many steps as fit in TRAIN_SECONDS;
-#   5. write the logs and the results report (curve PNG, markdown, JSON) under $OUT.
+#   2. time the training loop end to end (benchmarks/train_throughput.py) on MT10: CARE+PTSL
+#      and MT-SAC, serial and async collection (8 workers), eager and compiled + CUDA-graph
+#      update, in paired rounds while the MT10 time allows;
+#   3. the same on MT50 (its env construction costs ≈50 s serially): async collection only
+#      (15 workers), eager and compiled + CUDA graph;
+#   4. write the JSON and markdown results under $OUT (default: $OUT if set, else runs/gpu),
+#      after every run, so that a step cut short by its time limit keeps what it measured.
 #
+#   bash benchmarks/gpu_run.sh                      # results in $OUT, or runs/gpu
 #   OUT=gpu_out bash benchmarks/gpu_run.sh
 #   # a machine without network: fetch the wheels first on one that has it (see below), then
 #   WHEELS=.whl OUT=gpu_out bash benchmarks/gpu_run.sh
-#   # CPU dry run with a tiny budget:
-#   DEVICE=cpu TRAIN_SECONDS=20 BENCH_ARGS="--quick --presets mtsac_mt10_v3" \
-#     MODULE_ARGS="--quick --benchmarks MT10 --families care_ptsl --batch-size 100" \
-#     ENV_STRATEGY=sync OUT=/tmp/gpu_dry bash benchmarks/gpu_run.sh
+#   # CPU dry run at a tiny size:
+#   DEVICE=cpu UPDATES=eager TT_ARGS="--quick --tiny" OUT=/tmp/gpu_dry bash benchmarks/gpu_run.sh
+#
+# The async arm needs the async collector's config group (configs/collector/async.yaml);
+# where it does not exist the benchmark says so and runs serial collection only.
 #
 # Wheels for a Python 3.12 machine that already has torch (all deps but torch):
 #   python3 -m pip download --only-binary=:all: --python-version 3.12 \
@@ -25,61 +29,68 @@
 #   (then delete the torch/nvidia/triton wheels pip pulled in as dependencies)
 set -uo pipefail
 cd "$(dirname "$0")/.."
-OUT=${OUT:-gpu_out}
+OUT=${OUT:-runs/gpu}
 DEVICE=${DEVICE:-cuda}
-TRAIN_SECONDS=${TRAIN_SECONDS:-300}
-ENV_STRATEGY=${ENV_STRATEGY:-async}
-COMPILE=${COMPILE:-true}
-BENCH_ARGS=${BENCH_ARGS:---quick --presets mtsac_mt10_v3 mtsac_matched_mt10_v3 care_ptsl_mt10_v3 ptsl_mt10_v3}
-MODULE_ARGS=${MODULE_ARGS:---quick --split-batch 50}
+UPDATES=${UPDATES:-eager cudagraphs}
+# Whole-script limit; MT10 and MT50 get what is left of it after the install, in this ratio.
+TOTAL_SECONDS=${TOTAL_SECONDS:-570}
+MT10_SHARE=${MT10_SHARE:-60}
+MT10_ARGS=${MT10_ARGS:---collectors serial async --workers 8 --rounds 3 --random-steps 150 --warmup-steps 20 --steps 200}
+MT50_ARGS=${MT50_ARGS:---collectors async --workers-mt50 15 --rounds 2 --random-steps 100 --warmup-steps 20 --steps 100}
+TT_ARGS=${TT_ARGS:-}
 PY=${PY:-python3}
 mkdir -p "$OUT"
 start=$(date +%s)
 log() { echo "[$(( $(date +%s) - start )) s] $*" | tee -a "$OUT/gpu_run.log"; }
+left() { echo $(( TOTAL_SECONDS - ($(date +%s) - start) )); }
 
 # ---- 1. install
 if [ -n "${WHEELS:-}" ]; then
   "$PY" -m pip install -q --no-index --no-deps --no-compile --target /tmp/ptsl_site "$WHEELS"/*.whl \
     || { log "wheel install failed"; exit 1; }
   export PYTHONPATH="/tmp/ptsl_site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
-elif ! "$PY" -c "import torchrl, metaworld, hydra, rliable" 2>/dev/null; then
+elif ! "$PY" -c "import torchrl, metaworld, hydra" 2>/dev/null; then
   "$PY" -m pip install -q -e . || { log "install failed"; exit 1; }
 fi
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" WANDB_MODE=offline WANDB_SILENT=true MPLBACKEND=Agg
 {
   echo "commit: $(git rev-parse HEAD 2>/dev/null || echo unknown)"
   echo "date: $(date -u)"
-  echo "command: OUT=$OUT DEVICE=$DEVICE TRAIN_SECONDS=$TRAIN_SECONDS bash benchmarks/gpu_run.sh"
+  echo "command: OUT=$OUT DEVICE=$DEVICE TOTAL_SECONDS=$TOTAL_SECONDS bash benchmarks/gpu_run.sh"
   nvidia-smi -L 2>/dev/null || echo "no nvidia-smi"
+  nproc
   "$PY" -c "import torch, torchrl; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'cuda', torch.cuda.is_available())"
 } > "$OUT/machine.txt" 2>&1
 log "installed; $(tail -n 1 "$OUT/machine.txt")"
 
-# ---- 2. update timing, eager and compiled
-compile_flag=""
-[ "$COMPILE" = true ] && compile_flag="--compile"
-"$PY" benchmarks/update_throughput.py --device "$DEVICE" $compile_flag $BENCH_ARGS \
-  > "$OUT/update_throughput.txt" 2>&1 || log "update benchmark failed (see update_throughput.txt)"
-log "update timing: $(tail -n 1 "$OUT/update_throughput.txt")"
+# ---- 2. MT10: each round runs every arm; no new round starts past the time budget, and the
+# limit (SIGTERM, then SIGKILL 20 s later) ends a round cut short, keeping the finished runs.
+remaining=$(left)
+budget=$(( remaining * MT10_SHARE / 100 ))
+# shellcheck disable=SC2086
+timeout -k 20 "$budget" "$PY" benchmarks/train_throughput.py --device "$DEVICE" \
+  --benchmarks MT10 --methods care_ptsl mtsac --updates $UPDATES $MT10_ARGS $TT_ARGS \
+  --time-budget $(( budget * 2 / 3 )) --out "$OUT/train_throughput_mt10.json" \
+  > "$OUT/train_throughput_mt10.log" 2>&1 \
+  || log "MT10 benchmark ended with an error or its time limit (see train_throughput_mt10.log)"
+log "MT10 done: $(tail -n 1 "$OUT/train_throughput_mt10.log")"
 
-# ---- 3. module step timing, critics vmapped (SACLoss's way) and called one after the other
-"$PY" benchmarks/module_throughput.py --device "$DEVICE" $MODULE_ARGS \
-  > "$OUT/module_throughput.txt" 2>&1 || log "module benchmark failed (see module_throughput.txt)"
-log "module timing: $(tail -n 1 "$OUT/module_throughput.txt")"
-"$PY" benchmarks/module_throughput.py --device "$DEVICE" $MODULE_ARGS --critics separate \
-  > "$OUT/module_throughput_separate.txt" 2>&1 \
-  || log "module benchmark failed (see module_throughput_separate.txt)"
-log "module timing, separate critics: $(tail -n 1 "$OUT/module_throughput_separate.txt")"
+# ---- 3. MT50, with what is left
+budget=$(( $(left) - 25 ))
+if [ "$budget" -gt 60 ]; then
+  # shellcheck disable=SC2086
+  timeout -k 20 "$budget" "$PY" benchmarks/train_throughput.py --device "$DEVICE" \
+    --benchmarks MT50 --methods care_ptsl mtsac --updates $UPDATES $MT50_ARGS $TT_ARGS \
+    --time-budget $(( budget * 2 / 3 )) --out "$OUT/train_throughput_mt50.json" \
+    > "$OUT/train_throughput_mt50.log" 2>&1 \
+    || log "MT50 benchmark ended with an error or its time limit (see train_throughput_mt50.log)"
+  log "MT50 done: $(tail -n 1 "$OUT/train_throughput_mt50.log")"
+else
+  log "MT50 skipped: ${budget} s left"
+fi
 
-# ---- 4. train CARE+PTSL, MT10, paper protocol, within the time budget
-"$PY" recipes/train.py +experiment=care_ptsl_mt10_paper seed=1 "device=$DEVICE" \
-  "env.vector_strategy=$ENV_STRATEGY" "algo.compile=$COMPILE" "time_budget_s=$TRAIN_SECONDS" \
-  eval_every=3000 checkpoint_every=3000 logger=wandb progress=false \
-  "run_dir=$OUT/runs/care_ptsl_mt10_paper_s1" > "$OUT/train.log" 2>&1 \
-  || log "training failed (see train.log)"
-log "training: $(tail -n 1 "$OUT/train.log")"
-
-# ---- 5. report
-"$PY" recipes/report.py "$OUT/runs" --out "$OUT/report" > "$OUT/report.log" 2>&1 \
-  || log "report failed (see report.log)"
-log "done: $OUT/report/report.md"
+# ---- 4. results
+for f in "$OUT"/train_throughput_mt*.md; do
+  [ -f "$f" ] && { echo "## $(basename "$f" .md)"; cat "$f"; echo; }
+done > "$OUT/results.md"
+log "done: $OUT/results.md"

@@ -140,6 +140,10 @@ def _read_sps(run_dir: Path) -> dict[int, float]:
         return {int(float(step)): float(value) for step, value in csv.reader(f)}
 
 
+class StoppedError(RuntimeError):
+    """A run ended early on a stop signal (SIGTERM, SIGINT): no further run is started."""
+
+
 def time_run(train: ModuleType, overrides: list[str], start_step: int, end_step: int) -> dict:
     """One training run; its rate between ``start_step`` and ``end_step`` and its one-time
     costs (seconds)."""
@@ -149,6 +153,8 @@ def time_run(train: ModuleType, overrides: list[str], start_step: int, end_step:
     began = time.perf_counter()
     out = train.train(cfg)
     total = time.perf_counter() - began
+    if out["stopped_by"]:
+        raise StoppedError(f"the run was stopped by {out['stopped_by']}")
     sps = _read_sps(Path(cfg.run_dir))
     if start_step not in sps or end_step not in sps:
         raise RuntimeError(f"time/sps was not logged at steps {start_step} and {end_step}")
@@ -303,7 +309,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         nargs="+",
         choices=UPDATES,
         default=None,
-        help="default: eager and cudagraphs on CUDA; eager and compiled on a CPU",
+        help="default: eager and cudagraphs on CUDA, eager alone on a CPU (where compiling "
+        "the full-size update takes minutes: add compiled to time it)",
     )
     parser.add_argument("--protocol", choices=("paper", "mwplus"), default="paper")
     parser.add_argument("--device", default="cuda" if cuda else "cpu")
@@ -343,8 +350,6 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         args.rounds, args.random_steps, args.warmup_steps, args.steps = 1, 20, 5, 10
     if args.updates is None:
         args.updates = ["eager", "cudagraphs"] if args.device.startswith("cuda") else ["eager"]
-        if not args.device.startswith("cuda") and not args.quick:
-            args.updates.append("compiled")
     for name in ("rounds", "steps", "warmup_steps", "random_steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -359,6 +364,34 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return args
 
 
+def write_results(
+    args: argparse.Namespace, runs: list[dict], all_arms: list, wall_s: float
+) -> tuple[str, list[str]]:
+    """The tables and projections; with ``--out``, written as JSON and markdown (after every
+    run, so that a run cut short by a time limit keeps what was measured)."""
+    summary, ratios = summarize(runs, all_arms, tiny=args.tiny)
+    table = markdown(summary, ratios, args)
+    lines = projections(summary)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        result = {
+            "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+            "machine": {
+                "platform": platform.platform(),
+                "torch": torch.__version__,
+                "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+                "cpus": torch.get_num_threads(),
+            },
+            "runs": runs,
+            "summary": summary,
+            "ratios": ratios,
+            "wall_s": wall_s,
+        }
+        args.out.write_text(json.dumps(result, indent=2))
+        args.out.with_suffix(".md").write_text(table + "\n\n" + "\n".join(lines) + "\n")
+    return table, lines
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the rounds, print the tables and the projections, write ``--out``."""
     args = parse_args(argv)
@@ -371,6 +404,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     end_step = start_step + args.steps
     runs: list[dict[str, Any]] = []
     began = time.perf_counter()
+    stopped = False
     with tempfile.TemporaryDirectory(prefix="train_throughput_") as scratch:
         for k in range(args.rounds):
             elapsed = time.perf_counter() - began
@@ -391,34 +425,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                         f"compile {_fmt(record['compile_s'])} s)",
                         flush=True,
                     )
+                except StoppedError as err:
+                    record["error"], stopped = str(err), True
                 except Exception as err:  # one arm failing leaves the others' results
                     record["error"] = f"{type(err).__name__}: {err}"
                     print(f"round {k} {'/'.join(arm)} failed: {record['error']}", flush=True)
                     traceback.print_exc()
                 runs.append(record)
-    summary, ratios = summarize(runs, all_arms, tiny=args.tiny)
-    table = markdown(summary, ratios, args)
+                write_results(args, runs, all_arms, time.perf_counter() - began)
+                if stopped:
+                    break
+            if stopped:
+                print("stopped by a signal: the results so far are kept")
+                break
+    table, lines = write_results(args, runs, all_arms, time.perf_counter() - began)
     print()
     print(table)
-    lines = projections(summary)
     print("\n".join(lines))
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        result = {
-            "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-            "machine": {
-                "platform": platform.platform(),
-                "torch": torch.__version__,
-                "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
-                "cpus": torch.get_num_threads(),
-            },
-            "runs": runs,
-            "summary": summary,
-            "ratios": ratios,
-            "wall_s": time.perf_counter() - began,
-        }
-        args.out.write_text(json.dumps(result, indent=2))
-        args.out.with_suffix(".md").write_text(table + "\n\n" + "\n".join(lines) + "\n")
         print(f"wrote {args.out} and {args.out.with_suffix('.md')}")
     return 0 if all("error" not in r for r in runs) else 1
 
