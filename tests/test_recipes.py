@@ -124,6 +124,7 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, monkeypatch):
                 out["loss_qvalue"] = torch.tensor(float("nan"))
             return out
 
+        step.compile_seconds = None  # an eager update: no compile cost to log
         return step
 
     monkeypatch.setattr(train_recipe, "make_sac_update", poisoned)
