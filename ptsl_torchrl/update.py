@@ -231,12 +231,12 @@ def make_sac_update(
             raise ValueError(
                 f"cudagraphs=True needs the loss's parameters on a CUDA device, not {device}."
             )
-        for optimizer in optimizers:
-            if optimizer is not None and not all(g["capturable"] for g in optimizer.param_groups):
-                raise ValueError(
-                    "cudagraphs=True needs capturable optimizers: "
-                    "make_sac_optimizers(..., capturable=True)."
-                )
+        groups = [g for opt in optimizers if opt is not None for g in opt.param_groups]
+        if not all(group.get("capturable") for group in groups):
+            raise ValueError(
+                "cudagraphs=True needs capturable optimizers: "
+                "make_sac_optimizers(..., capturable=True)."
+            )
 
     def sequential(batch: TensorDictBase) -> TensorDictBase:
         task_id = loss.task_ids(batch)
@@ -307,6 +307,16 @@ class SACUpdate:
     """``update(batch) -> metrics``: eager for ``warmup`` calls, then the fast function.
 
     Built by :func:`make_sac_update`.
+
+    Args:
+        eager: the update in eager mode.
+        fast: the compiled and / or recorded update (``eager`` itself for an eager update).
+
+    Keyword Args:
+        warmup: calls of ``eager`` before ``fast`` takes over.
+        ready_after: calls of ``fast`` until it runs at its steady speed (1 for a compiled
+            function, :data:`CUDAGRAPH_WARMUP` for a CUDA graph, 0 when ``fast`` is ``eager``).
+        device: the parameters' device, synchronised around the timed calls.
 
     Attributes:
         compile_seconds: wall time of the fast function's first ``ready_after`` calls (the
