@@ -543,7 +543,7 @@ def test_compiled_update_matches_eager() -> None:
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need CUDA")
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 @pytest.mark.filterwarnings("ignore::UserWarning")
-@pytest.mark.parametrize("compile", [False, True])
+@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_cuda_graph_update_matches_eager(compile: bool) -> None:
     """The update recorded into a CUDA graph (tensordict's CudaGraphModule), compiled or not,
     against the eager update on the same device: same losses and parameters."""
