@@ -36,6 +36,7 @@ import csv
 import importlib.util
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -380,7 +381,8 @@ def write_results(
                 "platform": platform.platform(),
                 "torch": torch.__version__,
                 "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
-                "cpus": torch.get_num_threads(),
+                "cpus": os.cpu_count(),
+                "torch_threads": torch.get_num_threads(),
             },
             "runs": runs,
             "summary": summary,
