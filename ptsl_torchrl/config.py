@@ -366,11 +366,6 @@ def validate_config(cfg: DictConfig) -> list[str]:
             f"algo.cudagraphs=true needs device=cuda (CUDA graphs record CUDA kernels), got "
             f"device={cfg.device!r}: use algo.cudagraphs=false, or algo.compile=true alone"
         )
-    if algo.cudagraphs and algo.sampler != "task_balanced":
-        raise ConfigError(
-            f"algo.cudagraphs=true needs algo.sampler=task_balanced, got {algo.sampler!r}: the "
-            "recorded update takes the per-task layers' grouped path without checking the ids"
-        )
     if algo.buffer_size < num_tasks:
         raise ConfigError(f"algo.buffer_size must be >= the number of tasks ({num_tasks})")
     steps = algo.env_steps_per_batch

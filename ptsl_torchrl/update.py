@@ -33,7 +33,6 @@ from torch import nn
 from torch.optim import Adam, Optimizer
 from torchrl.objectives import SoftUpdate
 
-from ptsl_torchrl.modules import assume_task_grouped
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 
 __all__ = [
@@ -204,10 +203,9 @@ def make_sac_update(
         compile_mode: ``mode`` passed to ``torch.compile``.
         cudagraphs: record the update (compiled or not) into a CUDA graph and replay it
             (:class:`tensordict.nn.CudaGraphModule`); needs CUDA parameters and optimizers built
-            with ``capturable=True``. Every batch must then have the same shape and device, and
-            be task-grouped (a task-balanced sample): the recorded update takes the per-task
-            layers' grouped path without checking the ids (:func:`~ptsl_torchrl.modules.
-            assume_task_grouped`).
+            with ``capturable=True``. Every batch must then have the same shape and device. The
+            recorded per-task layers run both of their paths and keep the right one
+            (:func:`~ptsl_torchrl.modules.by_task_layout`).
         warmup: eager updates before the compiled / recorded function takes over (they also
             create the optimizers' state, so that the compiler sees it from its first call).
 
@@ -289,14 +287,7 @@ def make_sac_update(
     if compile:
         fast, ready_after = torch.compile(step, mode=compile_mode), 1
     if cudagraphs:
-        inner = fast
-
-        def task_grouped(batch: TensorDictBase) -> TensorDictBase:
-            # a graph holds no host read of the ids' layout: the batches are task-balanced
-            with assume_task_grouped():
-                return inner(batch)
-
-        fast = CudaGraphModule(task_grouped, in_keys=[], out_keys=[], warmup=CUDAGRAPH_WARMUP)
+        fast = CudaGraphModule(fast, in_keys=[], out_keys=[], warmup=CUDAGRAPH_WARMUP)
         ready_after = CUDAGRAPH_WARMUP
     return SACUpdate(
         step, fast, warmup=warmup if ready_after else 0, ready_after=ready_after, device=device

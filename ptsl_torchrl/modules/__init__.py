@@ -22,7 +22,6 @@ from ptsl_torchrl.modules.care import CAREEncoder, CARETaskEncoder
 from ptsl_torchrl.modules.heads import MultiHeadMLP
 from ptsl_torchrl.modules.layers import (
     BatchedLinear,
-    assume_task_grouped,
     by_task_layout,
     grouped_task_ids,
     is_task_grouped,
@@ -51,7 +50,6 @@ __all__ = [
     "SoftModularizedMLP",
     "TaskLinear",
     "TaskOneHot",
-    "assume_task_grouped",
     "by_task_layout",
     "grouped_task_ids",
     "is_task_grouped",

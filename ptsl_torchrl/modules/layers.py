@@ -18,24 +18,22 @@ under ``torch.compile`` both paths are traced and ``torch.cond`` picks one at ru
 check neither breaks the graph nor recompiles. The ids must not be ``vmap``-ped over (SACLoss
 vmaps its critics over their parameters only).
 
-A CUDA graph can hold neither the host read nor a data-dependent branch: under
-:func:`assume_task_grouped` (the SAC update recorded with ``cudagraphs``, whose batches are
-task-balanced samples) every batch whose size is a multiple of ``T`` takes the grouped path
-without the check.
+A CUDA graph can hold neither the host read nor a data-dependent branch: while a CUDA stream is
+being captured (``torch.cuda.is_current_stream_capturing()``, the SAC update recorded with
+``cudagraphs``), both paths run and ``torch.where`` keeps the grouped one where the check holds,
+so the recorded graph is right for any ids.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
 
 __all__ = [
     "BatchedLinear",
-    "assume_task_grouped",
     "by_task_layout",
     "check_positive",
     "grouped_task_ids",
@@ -95,22 +93,6 @@ def is_task_grouped(task_id: Tensor, num_tasks: int) -> Tensor | None:
     return (flat.view(num_tasks, batch // num_tasks) == tasks[:, None]).all()
 
 
-_ASSUME_GROUPED = False
-
-
-@contextlib.contextmanager
-def assume_task_grouped() -> Iterator[None]:
-    """Within the block, :func:`by_task_layout` takes the grouped path for every batch whose
-    size is a multiple of ``T``, without checking the ids (for code recorded into a CUDA graph,
-    whose batches are task-grouped by construction: a task-balanced replay sample)."""
-    global _ASSUME_GROUPED
-    previous, _ASSUME_GROUPED = _ASSUME_GROUPED, True
-    try:
-        yield
-    finally:
-        _ASSUME_GROUPED = previous
-
-
 def by_task_layout(
     task_id: Tensor,
     num_tasks: int,
@@ -135,12 +117,11 @@ def by_task_layout(
     Returns:
         What the chosen function returns.
     """
-    flat = task_id.reshape(-1)
-    if _ASSUME_GROUPED and flat.shape[0] and flat.shape[0] % num_tasks == 0:
-        return grouped(*operands)
     flag = is_task_grouped(task_id, num_tasks)
     if flag is None:
         return general(*operands)
+    if torch.cuda.is_available() and torch.cuda.is_current_stream_capturing():
+        return torch.where(flag, grouped(*operands), general(*operands))
     if torch.compiler.is_compiling():
         return torch.cond(flag, grouped, general, tuple(operands))
     return grouped(*operands) if bool(flag) else general(*operands)

@@ -208,16 +208,16 @@ def test_per_task_hidden_layers_need_a_trunk():
         MultiHeadMLP(in_dim=6, hidden_dim=8, num_layers=0, out_dim=3, num_tasks=2, task_layers=2)
 
 
-def test_assume_task_grouped_skips_the_check_within_its_block():
-    from ptsl_torchrl.modules import assume_task_grouped, by_task_layout
+def test_layout_choice_while_a_cuda_graph_is_captured_is_right_for_any_ids(monkeypatch):
+    """While a stream is captured, both paths run and the check picks, without a host read."""
+    from ptsl_torchrl.modules import by_task_layout
 
-    shuffled = torch.tensor([1, 0, 0, 1])
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)
+    x = torch.arange(4.0)
 
-    def pick(ids: torch.Tensor) -> str:
-        return by_task_layout(ids, 2, lambda: "grouped", lambda: "general", ())
+    def pick(ids: torch.Tensor) -> torch.Tensor:
+        return by_task_layout(ids, 2, lambda v: v + 1, lambda v: v - 1, (x,))
 
-    assert pick(shuffled) == "general"
-    with assume_task_grouped():
-        assert pick(shuffled) == "grouped"
-        assert pick(torch.tensor([0, 1, 0])) == "general"  # 3 rows: not a multiple of T
-    assert pick(shuffled) == "general"
+    torch.testing.assert_close(pick(torch.tensor([0, 0, 1, 1])), x + 1)  # grouped
+    torch.testing.assert_close(pick(torch.tensor([1, 0, 0, 1])), x - 1)  # shuffled
