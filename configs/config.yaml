@@ -3,6 +3,7 @@ defaults:
   - env: mt10
   - model: care_ptsl
   - algo: sac
+  - collector: serial
   - logger: wandb
   - override hydra/job_logging: stdout
   - _self_

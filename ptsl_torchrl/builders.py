@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable, Sequence
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import EnvBase
@@ -12,13 +15,21 @@ from ptsl_torchrl.evaluation import make_eval_env
 from ptsl_torchrl.models import make_actor_critic_from_env, make_qvalue_nets
 from ptsl_torchrl.objectives import MultiTaskSACLoss
 
-__all__ = ["make_agent", "make_envs"]
+__all__ = ["make_agent", "make_envs", "make_worker_env_fns"]
 
 
-def make_envs(cfg: DictConfig, *, protocol: str | None = None) -> tuple[EnvBase, EnvBase]:
+def _benchmark(cfg: DictConfig) -> str | list[str]:
+    benchmark = cfg.env.benchmark
+    return benchmark if isinstance(benchmark, str) else list(OmegaConf.to_container(benchmark))
+
+
+def make_envs(
+    cfg: DictConfig, *, protocol: str | None = None, train: bool = True
+) -> tuple[EnvBase | None, EnvBase]:
     """The training env and a separate eval env with the same seed (hence the same goals).
 
-    ``protocol`` overrides the config's evaluation protocol.
+    ``protocol`` overrides the config's evaluation protocol. ``train=False`` builds no training
+    env (``None`` in its place): with ``collector.kind=async`` the workers build their own.
     """
     env_cfg = cfg.env
     kwargs = {
@@ -28,16 +39,47 @@ def make_envs(cfg: DictConfig, *, protocol: str | None = None) -> tuple[EnvBase,
         "seed": cfg.seed,
         "device": torch.device(cfg.device),
     }
-    train_env = make_metaworld_env(
-        env_cfg.benchmark,
-        goals=env_cfg.goals,
-        vector_strategy=env_cfg.vector_strategy,
-        normalize_reward=env_cfg.normalize_reward,
-        **kwargs,
-    )
+    train_env = None
+    if train:
+        train_env = make_metaworld_env(
+            env_cfg.benchmark,
+            goals=env_cfg.goals,
+            vector_strategy=env_cfg.vector_strategy,
+            normalize_reward=env_cfg.normalize_reward,
+            **kwargs,
+        )
     # Evaluation reports raw returns: its env never normalises rewards.
     eval_env = make_eval_env(env_cfg.benchmark, protocol=protocol or env_cfg.protocol, **kwargs)
     return train_env, eval_env
+
+
+def make_worker_env_fns(
+    cfg: DictConfig, task_slices: Sequence[tuple[int, int]], *, skip_goals: int = 0
+) -> list[Callable[[], EnvBase]]:
+    """One picklable factory per collector worker: the training env over that worker's tasks.
+
+    Each env writes the global task ids and draws the goals of the full training env's rows
+    (same seed); ``skip_goals`` starts the goal schedules that many episodes in (a resumed run).
+    The envs are on the CPU, where the workers step them.
+    """
+    env_cfg = cfg.env
+    return [
+        functools.partial(
+            make_metaworld_env,
+            _benchmark(cfg),
+            goals=env_cfg.goals,
+            max_episode_steps=env_cfg.max_episode_steps,
+            reward_function_version=env_cfg.reward_function_version,
+            one_hot=env_cfg.one_hot,
+            normalize_reward=env_cfg.normalize_reward,
+            vector_strategy=env_cfg.vector_strategy,
+            seed=cfg.seed,
+            device="cpu",
+            task_slice=(int(start), int(stop)),
+            skip_goals=skip_goals,
+        )
+        for start, stop in task_slices
+    ]
 
 
 def make_agent(cfg: DictConfig, env: EnvBase) -> tuple[ProbabilisticActor, MultiTaskSACLoss]:

@@ -162,6 +162,12 @@ def _storages() -> Sequence[str]:
     return STORAGES
 
 
+def _collector_kinds() -> Sequence[str]:
+    from ptsl_torchrl.data import COLLECTOR_KINDS
+
+    return COLLECTOR_KINDS
+
+
 def _orders() -> Sequence[str]:
     from ptsl_torchrl.update import ORDERS
 
@@ -233,6 +239,11 @@ SCHEMA: dict[str, Any] = {
         "utd_ratio": positive_number,
         "env_steps_per_batch": positive_int,
         "compile": boolean,
+    },
+    "collector": {
+        "kind": choice_of(_collector_kinds),
+        "num_workers": positive_int,
+        "weight_sync_every": positive_int,
     },
     "logger": {
         "backend": choice("wandb", "csv"),
@@ -334,7 +345,8 @@ def validate_config(cfg: DictConfig) -> list[str]:
     Checks every key and value of every section (:data:`SCHEMA`): the env (benchmark / task
     names, goals, episode length, protocol), the model (architecture name, keyword names and
     values of its builder, D < H for PTSL, the embedding file and its contents), the algorithm
-    (finite positive rates, batch size divisible by T for task-balanced batches), the device,
+    (finite positive rates, batch size divisible by T for task-balanced batches), the collector
+    (1 <= num_workers <= T), the device,
     seed and threads, and the schedule (checkpoints at episode boundaries, so that a resumed
     run continues exactly).
     """
@@ -358,6 +370,12 @@ def validate_config(cfg: DictConfig) -> list[str]:
         )
     if algo.buffer_size < num_tasks:
         raise ConfigError(f"algo.buffer_size must be >= the number of tasks ({num_tasks})")
+    collector = cfg.collector
+    if collector.kind == "async" and collector.num_workers > num_tasks:
+        raise ConfigError(
+            f"collector.num_workers={collector.num_workers} must be at most the number of tasks "
+            f"({num_tasks}): every worker steps a share of at least one task"
+        )
     steps = algo.env_steps_per_batch
     for name, value in (
         ("eval_every", cfg.eval_every),

@@ -7,6 +7,8 @@ keeps a single mapping of everything it checkpoints and restores.
   checkpoint grows with what is stored, not with the buffer's capacity), plus its writer's and
   sampler's state.
 * :class:`EnvState`: the goal schedule of the multi-task env and its transforms' state.
+* :class:`WorkerEnvState`: its stand-in with ``collector.kind=async``, where the envs live in the
+  collector's workers and a resumed run restarts them (nothing to save).
 * :class:`CollectorState`: TorchRL's collector state (frame counter, trajectory ids) without the
   policy weights (the loss holds them) and without the env (:class:`EnvState` holds it).
 """
@@ -20,7 +22,7 @@ from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
 from torchrl.envs import TransformedEnv
 
-__all__ = ["BufferState", "CollectorState", "EnvState"]
+__all__ = ["BufferState", "CollectorState", "EnvState", "WorkerEnvState"]
 
 
 class BufferState:
@@ -71,6 +73,21 @@ class EnvState:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.env.base_env.set_goal_state(state["goals"])
         self.env.transform.load_state_dict(state["transforms"])
+
+
+class WorkerEnvState:
+    """The env part of an async-collection run's state: the envs live in the workers.
+
+    A resumed run restarts every worker's env at a fresh episode, its goal schedules advanced by
+    the episodes already run (``skip_goals``); with ``normalize_reward`` the running reward
+    statistics restart too.
+    """
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"in_workers": True}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass  # a serial run's env state too: the workers build fresh envs
 
 
 class CollectorState:

@@ -12,7 +12,9 @@ A bad key or value stops with one line and exit code 2 before any env, network o
 SIGINT, SIGTERM and SIGUSR2 stop the run at the end of the current episode with a checkpoint;
 ``resume=true`` continues it exactly (``resume=auto``: continue if there is a checkpoint, else
 start). In a submitit job, SIGUSR2 then requeues the job, which continues from that checkpoint.
-A sweep (-m) writes each job's run into sweeps/<sweep_name>/<run_name>:
+``collector=async`` steps the envs in worker processes (``collector.num_workers``) while the
+updates run; a worker that fails stops the run with a checkpoint and exit code 1. A sweep (-m)
+writes each job's run into sweeps/<sweep_name>/<run_name>:
 
     python recipes/train.py -m +experiment=care_ptsl_mt10_mwplus,mtsac_matched_mt10_mwplus seed=1,2
 """
@@ -33,7 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl import timeit
 from tqdm import tqdm
 
-from ptsl_torchrl.builders import make_agent, make_envs
+from ptsl_torchrl.builders import make_agent, make_envs, make_worker_env_fns
 from ptsl_torchrl.checkpoint import (
     CheckpointError,
     atomic_write_text,
@@ -44,10 +46,15 @@ from ptsl_torchrl.checkpoint import (
     set_rng_state,
 )
 from ptsl_torchrl.config import ConfigError, validate_config
-from ptsl_torchrl.data import make_collector, make_replay_buffer
+from ptsl_torchrl.data import (
+    CollectorWorkerError,
+    make_collector,
+    make_replay_buffer,
+    split_tasks,
+)
 from ptsl_torchrl.evaluation import default_episodes, evaluate, metrics_to_log
 from ptsl_torchrl.logging import RunLogger, make_loggers, truncate_csv_logs
-from ptsl_torchrl.run_state import BufferState, CollectorState, EnvState
+from ptsl_torchrl.run_state import BufferState, CollectorState, EnvState, WorkerEnvState
 from ptsl_torchrl.runinfo import run_environment
 from ptsl_torchrl.signals import GracefulStop
 from ptsl_torchrl.sweeps import requeue_after_stop
@@ -97,9 +104,10 @@ def _run(
     """The run itself, once :func:`train` has checked everything (reads top to bottom)."""
     num_tasks = len(task_names)
     run_dir = Path(cfg.run_dir)
-    ckpt_path = run_dir / CHECKPOINT
     model = OmegaConf.to_container(cfg.model, resolve=True)
-    run_info = {"model": model, "task_names": task_names}  # what a resume must match
+    async_collect = cfg.collector.kind == "async"
+    # what a resume must match (the collector kind: an async run's envs are not in its state)
+    run_info = {"model": model, "task_names": task_names, "collector": cfg.collector.kind}
     if resumed is not None:
         remove_stale_temp_files(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -109,12 +117,13 @@ def _run(
     device = torch.device(cfg.device)
     env_cfg, algo = cfg.env, cfg.algo
 
-    # ---- envs: the training env and a separate eval env with the same goals
-    train_env, eval_env = make_envs(cfg)
+    # ---- envs: the training env and a separate eval env with the same goals (async: the
+    # training envs are built by the collector's workers, each over its share of the tasks)
+    train_env, eval_env = make_envs(cfg, train=False) if async_collect else make_envs(cfg)
     eval_goals = eval_env.base_env.get_goal_state()  # every evaluation starts from these
 
     # ---- modules (actor, twin critics) and loss (targets, per-task α); optimizers; targets
-    actor, loss = make_agent(cfg, train_env)
+    actor, loss = make_agent(cfg, eval_env if async_collect else train_env)
     target_updater = make_target_updater(loss, tau=algo.tau, tau_encoder=algo.tau_encoder)
     optimizers = make_sac_optimizers(
         loss, actor_lr=algo.actor_lr, critic_lr=algo.critic_lr, alpha_lr=algo.alpha_lr
@@ -172,7 +181,7 @@ def _run(
         "optimizers": optimizers,
         "target_updater": target_updater,
         "replay_buffer": BufferState(replay_buffer),
-        "env": EnvState(train_env),
+        "env": WorkerEnvState() if async_collect else EnvState(train_env),
     }
     if resumed is not None:
         for name, part in state.items():
@@ -180,18 +189,86 @@ def _run(
 
     # ---- collector: random actions first, then the actor (it resets the env: after the restore)
     steps_per_batch = algo.env_steps_per_batch
-    collector = make_collector(
-        train_env,
-        actor,
-        frames_per_batch=num_tasks * steps_per_batch,
-        total_frames=num_tasks * cfg.total_steps,
-        init_random_frames=num_tasks * algo.init_random_steps,
-        device=device,
-    )
-    state["collector"] = CollectorState(collector)
-    if resumed is not None:
-        state["collector"].load_state_dict(resumed["collector"])
-        set_rng_state(resumed["rng"])  # after every construction that draws random numbers
+    episode = env_cfg.max_episode_steps
+    done_steps = counters["env_steps"]
+    if async_collect:
+        # The workers start here, with the actor's (restored) weights. A resumed run's workers
+        # start fresh episodes, their goal schedules advanced by the episodes already run; the
+        # random phase counts from where the run is.
+        slices = split_tasks(num_tasks, cfg.collector.num_workers)
+        collector = make_collector(
+            make_worker_env_fns(cfg, slices, skip_goals=done_steps // episode),
+            actor,
+            kind="async",
+            frames_per_batch=num_tasks * steps_per_batch,
+            total_frames=num_tasks * cfg.total_steps,
+            init_random_frames=num_tasks * max(0, algo.init_random_steps - done_steps),
+            task_slices=slices,
+            weight_sync_every=cfg.collector.weight_sync_every,
+            task_names=task_names,
+        )
+    else:
+        collector = make_collector(
+            train_env,
+            actor,
+            frames_per_batch=num_tasks * steps_per_batch,
+            total_frames=num_tasks * cfg.total_steps,
+            init_random_frames=num_tasks * algo.init_random_steps,
+            device=device,
+        )
+    try:  # no worker process outlives the run, whatever ends it
+        state["collector"] = CollectorState(collector)
+        if resumed is not None:
+            if async_collect:  # its frames from the counters (the checkpoint may be serial)
+                saved = resumed["collector"] if resumed["run"].get("collector") == "async" else {}
+                resumed["collector"] = {**saved, "frames": num_tasks * done_steps}
+            state["collector"].load_state_dict(resumed["collector"])
+            set_rng_state(resumed["rng"])  # after every construction that draws random numbers
+        return _loop(
+            cfg,
+            task_names,
+            stop,
+            halt_after_step,
+            collector=collector,
+            actor=actor,
+            loss=loss,
+            update=update,
+            replay_buffer=replay_buffer,
+            eval_env=eval_env,
+            eval_goals=eval_goals,
+            logger=logger,
+            state=state,
+            counters=counters,
+            run_info=run_info,
+        )
+    finally:
+        collector.shutdown()
+
+
+def _loop(
+    cfg: DictConfig,
+    task_names: list[str],
+    stop: GracefulStop,
+    halt_after_step: int | None,
+    *,
+    collector: Any,
+    actor: torch.nn.Module,
+    loss: torch.nn.Module,
+    update: Any,
+    replay_buffer: Any,
+    eval_env: Any,
+    eval_goals: Any,
+    logger: RunLogger,
+    state: dict[str, Any],
+    counters: dict[str, Any],
+    run_info: dict[str, Any],
+) -> dict[str, Any]:
+    """Collect, update, log, evaluate and checkpoint until total_steps (or a stop)."""
+    num_tasks = len(task_names)
+    ckpt_path = Path(cfg.run_dir) / CHECKPOINT
+    env_cfg, algo = cfg.env, cfg.algo
+    steps_per_batch = algo.env_steps_per_batch
+    async_collect = cfg.collector.kind == "async"
 
     eval_episodes = cfg.eval_episodes or default_episodes(env_cfg.protocol)
     losses = _LossAccumulator()
@@ -204,9 +281,13 @@ def _run(
         logger.log({**metrics_to_log(result, task_names), "train/frames": step * num_tasks}, step)
         return result["success_rate"]
 
+    saved_step = counters["env_steps"]  # the step of the checkpoint on disk (0: none yet)
+
     def checkpoint(step: int, updates_owed: float) -> None:
+        nonlocal saved_step
         losses.check_finite(step, ckpt_path)  # never save a diverged run over a good one
         counters.update(env_steps=step, updates_owed=updates_owed)
+        saved_step = step
         save_checkpoint(
             {
                 "run": run_info,
@@ -238,69 +319,80 @@ def _run(
     episode = env_cfg.max_episode_steps
     timeit.erase()
     timeit.mark_start("time/collect")
-    for batch in collector:
-        timeit.mark_end("time/collect")
-        with timeit("time/extend"):
-            replay_buffer.extend(batch)
-        step += steps_per_batch
+    try:
+        for batch in collector:
+            timeit.mark_end("time/collect")
+            with timeit("time/extend"):
+                replay_buffer.extend(batch)
+            step += steps_per_batch
 
-        # one update per vector-env step (utd_ratio), once the random phase is over
-        if step > algo.init_random_steps:
-            updates_owed += steps_per_batch * algo.utd_ratio
-            if algo.random_phase_burst and step - steps_per_batch <= algo.init_random_steps:
-                updates_owed += algo.init_random_steps
-            n_updates = math.floor(updates_owed)
-            updates_owed -= n_updates
-            for _ in range(n_updates):
-                with timeit("time/sample"):
-                    sample = replay_buffer.sample()
-                with timeit("time/update"):
-                    losses.add(update(sample))
-            counters["updates"] += n_updates
+            # one update per vector-env step (utd_ratio), once the random phase is over
+            if step > algo.init_random_steps:
+                updates_owed += steps_per_batch * algo.utd_ratio
+                if algo.random_phase_burst and step - steps_per_batch <= algo.init_random_steps:
+                    updates_owed += algo.init_random_steps
+                n_updates = math.floor(updates_owed)
+                updates_owed -= n_updates
+                for _ in range(n_updates):
+                    with timeit("time/sample"):
+                        sample = replay_buffer.sample()
+                    with timeit("time/update"):
+                        losses.add(update(sample))
+                counters["updates"] += n_updates
+                if async_collect and n_updates:
+                    with timeit("time/weight_sync"):
+                        collector.note_updates(n_updates)  # every weight_sync_every updates
 
-        if step % cfg.logger.log_every < steps_per_batch and losses:
-            train_metrics = losses.pop_means(step, ckpt_path)
-            logger.log(
-                {
-                    **train_metrics,
-                    "train/step_success": batch["next", "success"].float().mean().item(),
-                    "train/updates": counters["updates"],
-                    "train/frames": step * num_tasks,
-                    "time/sps": (step - start_step) / (time.perf_counter() - start),
-                    **timeit.todict(percall=True),  # seconds per call of each phase
-                },
-                step,
-            )
-            timeit.erase()
-        out_of_time = budget is not None and time.perf_counter() - start > budget
-        if cfg.eval_every and (step % cfg.eval_every == 0 or out_of_time):
-            with timeit("time/eval"):
-                last_success = run_eval(step)
-        at_boundary = step % episode == 0
-        if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
-            stop.signal and at_boundary
-        ):
-            with timeit("time/checkpoint"):
-                checkpoint(step, updates_owed)
-            if halt_after_step is not None and step >= halt_after_step:
+            if step % cfg.logger.log_every < steps_per_batch and losses:
+                train_metrics = losses.pop_means(step, ckpt_path)
+                logger.log(
+                    {
+                        **train_metrics,
+                        "train/step_success": batch["next", "success"].float().mean().item(),
+                        "train/updates": counters["updates"],
+                        "train/frames": step * num_tasks,
+                        "time/sps": (step - start_step) / (time.perf_counter() - start),
+                        **timeit.todict(percall=True),  # seconds per call of each phase
+                    },
+                    step,
+                )
+                timeit.erase()
+            out_of_time = budget is not None and time.perf_counter() - start > budget
+            if cfg.eval_every and (step % cfg.eval_every == 0 or out_of_time):
+                with timeit("time/eval"):
+                    last_success = run_eval(step)
+            at_boundary = step % episode == 0
+            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
+                stop.signal and at_boundary
+            ):
+                with timeit("time/checkpoint"):
+                    checkpoint(step, updates_owed)
+                if halt_after_step is not None and step >= halt_after_step:
+                    break
+            if stop.signal and at_boundary:
+                stopped_by = stop.signal.name
                 break
-        if stop.signal and at_boundary:
-            stopped_by = stop.signal.name
-            break
-        if out_of_time:
-            break
-        bar.update(steps_per_batch)
-        bar.set_postfix(
-            frames=step * num_tasks,
-            success=f"{last_success:.2f}",
-            sps=f"{(step - start_step) / (time.perf_counter() - start):.0f}",
-        )
-        timeit.mark_start("time/collect")
-    else:
-        if cfg.checkpoint_every and step % cfg.checkpoint_every and step % episode == 0:
-            checkpoint(step, updates_owed)  # the last steps too, when they end the run
+            if out_of_time:
+                break
+            bar.update(steps_per_batch)
+            bar.set_postfix(
+                frames=step * num_tasks,
+                success=f"{last_success:.2f}",
+                sps=f"{(step - start_step) / (time.perf_counter() - start):.0f}",
+            )
+            timeit.mark_start("time/collect")
+        else:
+            if cfg.checkpoint_every and step % cfg.checkpoint_every and step % episode == 0:
+                checkpoint(step, updates_owed)  # the last steps too, when they end the run
+    except CollectorWorkerError as err:
+        # A worker stopped. Every round up to ``step`` is complete (in the buffer, its updates
+        # done): keep that state, then stop with the worker named.
+        if step > saved_step:
+            checkpoint(step, updates_owed)
+        raise CollectorWorkerError(
+            f"{err} Checkpoint of env step {saved_step}: {ckpt_path} (continue with resume=true)."
+        ) from err
     bar.close()
-    collector.shutdown()
     eval_env.close()
     logger.finish()
     if losses:
@@ -349,6 +441,11 @@ def _resume_state(
     if list(run.get("task_names", [])) != task_names:
         raise CheckpointError(
             f"{path} was written for the tasks {run.get('task_names')}, not {task_names}"
+        )
+    if run.get("collector", "serial") == "async" and cfg.collector.kind != "async":
+        raise CheckpointError(
+            f"{path} was written with collector=async, whose envs live in the workers and are "
+            "not in the checkpoint: continue it with collector=async"
         )
     done = int(state["counters"]["env_steps"])
     if done >= cfg.total_steps:
@@ -406,6 +503,9 @@ def main(cfg: DictConfig) -> None:
             raise
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    except CollectorWorkerError as err:  # the run stopped with a checkpoint
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
     if metrics["stopped_by"]:
         print(
             f"stopped by {metrics['stopped_by']} at env step {metrics['env_steps']}: checkpoint "

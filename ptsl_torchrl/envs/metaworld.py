@@ -163,6 +163,11 @@ class _GoalSchedule(gym.Wrapper):
         # Meta-World's space has stale [0, 0] goal bounds (built before set_task).
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
 
+    def skip_goals(self, count: int) -> None:
+        """Advance the schedule as if ``count`` episodes had been reset (no simulator call)."""
+        for _ in range(count):
+            self._next_goal()
+
     def _next_goal(self) -> int:
         if self._replay is not None:
             goal, self._replay = self._replay, None
@@ -219,12 +224,15 @@ def _make_subenv(
     seed: int,
     max_episode_steps: int,
     reward_function_version: str,
+    skip_goals: int = 0,
 ) -> gym.Env:
     # Module-level (picklable) so that AsyncVectorEnv can build sub-envs in subprocesses.
     env = env_cls(reward_function_version=reward_function_version)
     env.seed(seed)
     env = gym.wrappers.TimeLimit(env, max_episode_steps)
-    return _GoalSchedule(env, tasks, mode, seed)
+    schedule = _GoalSchedule(env, tasks, mode, seed)
+    schedule.skip_goals(skip_goals)
+    return schedule
 
 
 def _success_flags(info: dict[str, Any]) -> torch.Tensor:
@@ -265,10 +273,14 @@ class AddTaskId(Transform):
     SAC's target is computed from ``("next", task_id)``.
 
     Args:
-        num_tasks: T, the env's batch size.
+        num_tasks: T, the number of tasks of the benchmark (the range of the ids and the size of
+            the one-hot encoding).
         one_hot: also append a one-hot encoding of the task id to ``observation``.
         task_id_key: key to write the id to.
         observation_key: observation key the one-hot is appended to.
+        task_ids: the ids of the env's sub-envs, in order (default ``0 .. T-1``: one sub-env per
+            task). An env that runs only some of the tasks (a worker's share) gives their ids,
+            so that it writes the same ids and one-hot vectors as the full env does.
     """
 
     def __init__(
@@ -278,14 +290,18 @@ class AddTaskId(Transform):
         one_hot: bool = False,
         task_id_key: str = keys.TASK_ID,
         observation_key: str = keys.OBSERVATION,
+        task_ids: Sequence[int] | None = None,
     ) -> None:
         super().__init__(in_keys=[], out_keys=[task_id_key])
+        ids = torch.arange(num_tasks) if task_ids is None else torch.as_tensor(list(task_ids))
+        if ids.numel() == 0 or ids.min() < 0 or ids.max() >= num_tasks:
+            raise ValueError(f"task_ids must be non-empty ids in [0, {num_tasks}), got {task_ids}")
         self.num_tasks = num_tasks
         self.one_hot = one_hot
         self.task_id_key = task_id_key
         self.observation_key = observation_key
-        self.register_buffer("_ids", torch.arange(num_tasks, dtype=torch.int64))
-        self.register_buffer("_eye", torch.eye(num_tasks, dtype=torch.float32))
+        self.register_buffer("_ids", ids.to(torch.int64))
+        self.register_buffer("_eye", torch.eye(num_tasks, dtype=torch.float32)[ids])
 
     def _write(self, td: TensorDictBase) -> TensorDictBase:
         ids = self._ids.to(td.device) if td.device is not None else self._ids
@@ -304,7 +320,7 @@ class AddTaskId(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         device = observation_spec.device
         observation_spec[self.task_id_key] = Categorical(
-            self.num_tasks, shape=(self.num_tasks,), dtype=torch.int64, device=device
+            self.num_tasks, shape=(len(self._ids),), dtype=torch.int64, device=device
         )
         if self.one_hot:
             obs = observation_spec[self.observation_key]
@@ -348,11 +364,13 @@ class MetaWorldEnv(GymWrapper):
 
     Attributes:
         vector_env: the gymnasium vector env it steps (one sub-env per task).
-        task_names: the tasks, in task-id order.
+        task_names: the tasks of its sub-envs, in task-id order.
+        task_ids: the (global) task id of every sub-env: ``0 .. T-1``, or a worker's share.
     """
 
     vector_env: gym.vector.VectorEnv
     task_names: list[str]
+    task_ids: list[int]
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         # One vector-env step written straight into a TensorDict. GymWrapper's generic path
@@ -444,6 +462,8 @@ def make_metaworld_env(
     vector_strategy: Literal["sync", "async"] = "sync",
     seed: int = 0,
     device: str | torch.device = "cpu",
+    task_slice: tuple[int, int] | None = None,
+    skip_goals: int = 0,
 ) -> MetaWorldTransformedEnv:
     """Build a Meta-World v3 multi-task benchmark as one batched TorchRL env.
 
@@ -468,6 +488,13 @@ def make_metaworld_env(
             since TorchRL switches multiprocessing to spawn).
         seed: the same seed gives the same goals and first observations in every run.
         device: device of the tensordicts.
+        task_slice: ``(start, stop)``: run only the benchmark's tasks ``start .. stop - 1`` (a
+            collector worker's share). Sub-env ``k`` then runs task ``start + k`` and writes
+            its global ``task_id`` (and one-hot over all T tasks); its goals and first
+            observations are those of row ``start + k`` of the full env (same seed). ``None``
+            (default): every task.
+        skip_goals: start every goal schedule as if this many episodes had already been reset
+            (a collector worker that continues a run: ``env_steps // max_episode_steps``).
 
     Returns:
         A ``TransformedEnv`` (:class:`MetaWorldTransformedEnv`) with ``batch_size == [T]``. Its
@@ -487,14 +514,23 @@ def make_metaworld_env(
         >>> td["next", "task_id"][:, 0]
         tensor([0, 1, 2, 3, 4, 5, 6, 7, 8, 9])
     """
-    names = benchmark_task_names(benchmark)
+    all_names = benchmark_task_names(benchmark)
     _validate(goals, max_episode_steps, reward_function_version, vector_strategy)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed={seed!r} is not allowed: expected a non-negative integer")
+    if isinstance(skip_goals, bool) or not isinstance(skip_goals, int) or skip_goals < 0:
+        raise ValueError(f"skip_goals={skip_goals!r} is not allowed: expected an integer >= 0")
+    start, stop = (0, len(all_names)) if task_slice is None else (int(i) for i in task_slice)
+    if not 0 <= start < stop <= len(all_names):
+        raise ValueError(
+            f"task_slice={task_slice!r} is not allowed: expected (start, stop) with "
+            f"0 <= start < stop <= {len(all_names)}"
+        )
+    names = all_names[start:stop]
 
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
-    tasks = _make_tasks(benchmark, names, seed)
+    tasks = _make_tasks(benchmark, all_names, seed)
     env_fns = [
         functools.partial(
             _make_subenv,
@@ -506,8 +542,9 @@ def make_metaworld_env(
             seed=int(np.random.SeedSequence([seed, i]).generate_state(1)[0]),
             max_episode_steps=max_episode_steps,
             reward_function_version=reward_function_version,
+            skip_goals=skip_goals,
         )
-        for i, name in enumerate(names)
+        for i, name in enumerate(names, start=start)
     ]
     vector_cls = {"sync": gym.vector.SyncVectorEnv, "async": gym.vector.AsyncVectorEnv}
     venv = vector_cls[vector_strategy](env_fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
@@ -516,8 +553,10 @@ def make_metaworld_env(
     base = MetaWorldEnv(venv, device=device)
     base.vector_env = venv
     base.task_names = names
+    base.task_ids = list(range(start, stop))
     base.set_info_dict_reader(_SuccessReader(len(names), device))
-    env = MetaWorldTransformedEnv(base, AddTaskId(len(names), one_hot=one_hot))
+    task_id = AddTaskId(len(all_names), one_hot=one_hot, task_ids=base.task_ids)
+    env = MetaWorldTransformedEnv(base, task_id)
     if normalize_reward:
         env.append_transform(RunningRewardNorm(len(names)))
     return env
