@@ -378,8 +378,9 @@ class AsyncRoundCollector:
     Random actions: TorchRL decides, each time a worker delivers a batch, whether its next
     batch uses random actions, from the frames delivered so far by all workers: the first
     batch of every worker is random, and the following ones while fewer than
-    ``init_random_frames`` frames (over all tasks) were delivered. When one worker delivers
-    faster, it may take one batch more of random actions than the others.
+    ``init_random_frames`` frames (over all tasks, not per worker) were delivered, whichever
+    workers delivered them: a worker that delivers faster may take more random batches than a
+    slower one.
 
     A worker that stops (an exception in its env, or killed) raises
     :class:`CollectorWorkerError` naming the worker and its tasks, within about a second.

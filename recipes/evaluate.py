@@ -43,8 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     protocol = args.protocol or cfg.env.protocol
     ckpt_path = args.checkpoint or args.run_dir / "checkpoint.pt"
 
-    train_env, eval_env = make_envs(cfg, protocol=protocol)
-    train_env.close()
+    _, eval_env = make_envs(cfg, protocol=protocol, train=False)
     actor, loss = make_agent(cfg, eval_env)
     loss.load_state_dict(state["loss"])
 
@@ -88,6 +87,8 @@ def _checked_inputs(args: argparse.Namespace):
     if args.device:
         device("--device", args.device)
         cfg.device = args.device
+    if "collector" not in cfg:  # a run written before the collector group: it was serial
+        cfg.collector = {"kind": "serial", "num_workers": 1, "weight_sync_every": 1}
     task_names = validate_config(cfg)
     state = load_checkpoint(ckpt_path, required=("format", "run", "loss", "counters"))
     run = state["run"]
