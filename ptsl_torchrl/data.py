@@ -383,7 +383,7 @@ class AsyncRoundCollector:
     slower one.
 
     A worker that stops (an exception in its env, or killed) raises
-    :class:`CollectorWorkerError` naming the worker and its tasks, within about a second.
+    :class:`CollectorWorkerError` naming the worker and its tasks, within seconds.
     Call :meth:`shutdown` in any case (it is idempotent).
     """
 
@@ -473,6 +473,9 @@ class AsyncRoundCollector:
         return dead
 
     def _failure(self, dead: list[tuple[int, int | None]]) -> CollectorWorkerError:
+        # Once one worker has failed TorchRL stops the others: name the failed ones.
+        failed = [(i, code) for i, code in dead if code != 0]
+        dead = failed or dead
         what = "; ".join(
             f"{self.describe_worker(i)} stopped"
             + (f" with exit code {code}" if code is not None else "")
