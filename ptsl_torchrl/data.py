@@ -380,7 +380,8 @@ class AsyncRoundCollector:
     batch of every worker is random, and the following ones while fewer than
     ``init_random_frames`` frames (over all tasks, not per worker) were delivered, whichever
     workers delivered them: a worker that delivers faster may take more random batches than a
-    slower one.
+    slower one, and the batches in flight when the count is reached are random too (up to
+    ``num_workers - 1`` worker batches more than ``init_random_frames``).
 
     A worker that stops (an exception in its env, or killed) raises
     :class:`CollectorWorkerError` naming the worker and its tasks, within seconds.

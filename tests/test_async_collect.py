@@ -446,3 +446,16 @@ def _cmdline(pid: int) -> str:
         return (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode()
     except OSError:
         return ""
+
+
+@pytest.mark.slow
+def test_random_actions_come_first_counted_over_all_workers(resumed_run):
+    """init_random_steps=10 of 2 tasks: 20 frames, 4 worker batches of 5 steps. TorchRL decides
+    at each delivered batch from the frames delivered by all workers, and every worker's first
+    batch is random: 4 random batches plus the one of the other worker still in flight."""
+    data = TensorDict(resumed_run["state"]["replay_buffer"]["data"]).auto_batch_size_(2)
+    random = (data["loc"] == 0).all(-1)  # random actions leave the policy's outputs empty
+    assert random[:5].all()  # the first batch of every worker
+    assert not random[20:].any()  # the resumed run is past the random phase
+    assert random.sum().item() == 5 * 5
+    assert random.reshape(8, 5, 2).all(1).sum().item() == 5  # whole batches
