@@ -426,6 +426,8 @@ class AsyncRoundCollector:
         self.total_frames = total_frames
         self.weight_sync_every = weight_sync_every
         self.frames = 0  # frames yielded (complete rounds)
+        #: batches the worker furthest ahead has delivered beyond the last yielded round
+        self.lag = 0
         self.weight_syncs = 0
         self.updates_since_sync = 0
         self._worker_of_task = [w for w, (a, b) in enumerate(slices) for _ in range(a, b)]
@@ -507,6 +509,7 @@ class AsyncRoundCollector:
                 first_task = int(batch.get(keys.TASK_ID).reshape(-1)[0])
                 pending[self._worker_of_task[first_task]].append(batch)
             out = torch.cat([queue.popleft() for queue in pending], dim=0)
+            self.lag = max(len(queue) for queue in pending)
             self.frames += out.numel()
             yield out
 

@@ -353,6 +353,8 @@ def _loop(
                         "train/frames": step * num_tasks,
                         "time/sps": (step - start_step) / (time.perf_counter() - start),
                         **timeit.todict(percall=True),  # seconds per call of each phase
+                        # async: batches the fastest worker is ahead of the last round
+                        **({"train/worker_lag": collector.lag} if async_collect else {}),
                     },
                     step,
                 )

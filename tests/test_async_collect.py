@@ -251,6 +251,7 @@ def resumed_run(tmp_path_factory):
         "children_after_halt": children_after_halt,
         "children_after_done": worker_processes(),
         "state": load_checkpoint(run_dir / "checkpoint.pt"),
+        "run_dir": run_dir,
     }
 
 
@@ -266,6 +267,11 @@ def test_resumed_async_run_reaches_total_steps_with_right_counters(resumed_run):
     assert state["collector"]["frames"] == 2 * 40
     # weight_sync_every=10: after the rounds of steps 20 (first run), 30 and 40 (resumed run)
     assert state["collector"]["weight_syncs"] == 3
+    # the time of the weight pushes and how far the fastest worker runs ahead are logged
+    scalars = next((resumed_run["run_dir"] / "csv").glob("*/scalars"))
+    assert (scalars / "time" / "weight_sync.csv").is_file()
+    lags = (scalars / "train" / "worker_lag.csv").read_text().splitlines()
+    assert lags and all(int(float(row.split(",")[1])) >= 0 for row in lags)
 
 
 @pytest.mark.slow
