@@ -310,6 +310,20 @@ def test_no_worker_survives_the_run(resumed_run):
     assert resumed_run["children_after_done"] == []
 
 
+@pytest.mark.slow
+def test_an_exception_in_the_main_process_leaves_no_worker(tmp_path, monkeypatch):
+    def failing_update(*args, **kwargs):
+        def update(sample):
+            raise RuntimeError("update failed")
+
+        return update
+
+    monkeypatch.setattr(train_recipe, "make_sac_update", failing_update)
+    with _Deadline(300), pytest.raises(RuntimeError, match="update failed"):
+        train_recipe.train(compose_config(tiny(tmp_path / "run")))
+    assert worker_processes() == []
+
+
 # ---- a worker that fails
 
 

@@ -530,7 +530,9 @@ def make_metaworld_env(
 
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
-    tasks = _make_tasks(benchmark, all_names, seed)
+    # MT10 / MT50 draw the goals of all their tasks together: a share of them needs the whole
+    # draw. A task list draws each task's goals on its own: only the share's are drawn.
+    tasks = _make_tasks(benchmark, all_names if isinstance(benchmark, str) else names, seed)
     env_fns = [
         functools.partial(
             _make_subenv,
