@@ -288,7 +288,11 @@ def test_killed_between_checkpoints_resumes_exactly_without_repeated_log_rows(tm
         assert steps == sorted(set(steps))
     a = load_checkpoint(tmp_path / "a" / "checkpoint.pt")
     b = load_checkpoint(run_dir / "checkpoint.pt")
-    assert a["counters"] == b["counters"]
+    wall = "elapsed_s"  # the loop's wall time differs from run to run
+    assert {k: v for k, v in a["counters"].items() if k != wall} == {
+        k: v for k, v in b["counters"].items() if k != wall
+    }
+    assert b["counters"][wall] > 0
     for name in ("actor", "critic", "alpha"):
         _assert_equal_nested(a["optimizers"][name], b["optimizers"][name])
     # Trajectory ids continue across the resume instead of starting at 0 again (the resumed
