@@ -14,10 +14,8 @@
 #   # a machine without network: fetch the wheels first on one that has it (see below), then
 #   WHEELS=.whl OUT=gpu_out bash benchmarks/gpu_run.sh
 #   # CPU dry run at a tiny size:
-#   DEVICE=cpu UPDATES=eager TT_ARGS="--quick --tiny" OUT=/tmp/gpu_dry bash benchmarks/gpu_run.sh
-#
-# The async arm needs the async collector's config group (configs/collector/async.yaml);
-# where it does not exist the benchmark says so and runs serial collection only.
+#   DEVICE=cpu UPDATES=eager TT_ARGS="--quick --tiny" MT10_ARGS="--workers 2" \
+#     MT50_ARGS="--collectors async --workers-mt50 2" OUT=/tmp/gpu_dry bash benchmarks/gpu_run.sh
 #
 # Wheels for a Python 3.12 machine that already has torch (all deps but torch):
 #   python3 -m pip download --only-binary=:all: --python-version 3.12 \
@@ -35,8 +33,8 @@ UPDATES=${UPDATES:-eager cudagraphs}
 # Whole-script limit; MT10 and MT50 get what is left of it after the install, in this ratio.
 TOTAL_SECONDS=${TOTAL_SECONDS:-570}
 MT10_SHARE=${MT10_SHARE:-60}
-MT10_ARGS=${MT10_ARGS:---collectors serial async --workers 8 --rounds 3 --random-steps 150 --warmup-steps 20 --steps 200}
-MT50_ARGS=${MT50_ARGS:---collectors async --workers-mt50 15 --rounds 2 --random-steps 100 --warmup-steps 20 --steps 100}
+MT10_ARGS=${MT10_ARGS:---collectors serial async --workers 8 --rounds 3 --random-steps 150 --warmup-steps 20 --steps 200 --override algo.env_steps_per_batch=10}
+MT50_ARGS=${MT50_ARGS:---collectors async --workers-mt50 15 --rounds 2 --random-steps 100 --warmup-steps 20 --steps 100 --override algo.env_steps_per_batch=10}
 TT_ARGS=${TT_ARGS:-}
 PY=${PY:-python3}
 mkdir -p "$OUT"
