@@ -3,7 +3,10 @@
 Nothing short of learning catches a sign or key error in the loss, the per-task α, the target
 updates or the env wiring. The run is the single-task sanity preset of
 ``benchmarks/single_task.sh`` (MT-SAC 400x3, α from 0.1, batch 128, the goal fixed by the seed,
-150-step episodes, v2 reward) with a fixed seed and one thread; about 6 minutes on a CPU.
+150-step episodes, v2 reward) with a fixed seed and one thread, step for step the suite's seed-2
+run on the machine of docs/results/single_task (6 minutes there when the machine is free). It is
+in the slow tier (``make test-all``): another CPU rounds differently and so follows another
+trajectory, and one suite seed in three had not reached 0.9 by this budget.
 
 With one fixed goal and a deterministic policy every evaluation is all or nothing: a policy that
 stops just outside reach-v3's 5 cm success radius scores 0, one just inside scores 1, and a
@@ -25,6 +28,7 @@ BUDGET = 10_500  # env steps; the suite's seeds first reach 0.9 at 6,000 and 7,5
 EVAL_EVERY = 1500
 
 
+@pytest.mark.slow
 @pytest.mark.learning
 def test_single_task_sac_solves_reach(tmp_path):
     run_dir = tmp_path / "run"
@@ -52,4 +56,5 @@ def test_single_task_sac_solves_reach(tmp_path):
     assert curve[0] == 0.0  # the untrained policy does not reach the goal
     last = [curve[s] for s in sorted(curve)[-3:]]
     assert max(last) >= 0.9, f"reach-v3 success over the last evaluations: {curve}"
-    assert out["train/alpha"] < 0.1  # α moved down from its start
+    # the policy left its near-uniform start (≈2.5 nats) for the entropy target (-4 nats)
+    assert out["train/entropy"] < 0.0
