@@ -24,7 +24,8 @@ from recipe_utils import compose_config, load_recipe
 
 train_recipe = load_recipe("train")
 
-BUDGET = 10_500  # env steps; the suite's seeds first reach 0.9 at 6,000 and 7,500
+# env steps; suite seeds 1 and 2 first reach 0.9 at 6,000 and 7,500, seed 3 not by 12,000
+BUDGET = 10_500
 EVAL_EVERY = 1500
 
 
