@@ -76,7 +76,10 @@ def test_every_preset_and_seed_gets_its_own_run_dir():
             cfg, _ = _compose_job([f"+experiment={experiment}", "sweep_name=s"])
             runs[experiment] = (cfg.preset, cfg.env.name)
             benchmark, protocol = cfg.env.benchmark, cfg.env.protocol
-            assert cfg.env.name == benchmark.lower() + ("_paper" if protocol == "paper" else "")
+            if isinstance(benchmark, str):
+                assert cfg.env.name == benchmark.lower() + ("_paper" if protocol == "paper" else "")
+            else:  # a task list (the single-task presets): its env config names it
+                assert cfg.env.name
             assert cfg.run_dir == f"sweeps/s/{cfg.preset}__{cfg.env.name}__s1"
         for seed in (2, 3):
             cfg, _ = _compose_job([f"+experiment={EXPERIMENTS[0]}", f"seed={seed}", "sweep_name=s"])

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from ptsl_torchrl.protocols import protocol_label
+from ptsl_torchrl.protocols import PROTOCOL_LABELS, protocol_label
 
 from .runs import ALPHA_METRIC, ELAPSED_METRIC, ENTROPY_METRIC, SUCCESS_METRIC, load_runs
 from .stats import DEFAULT_RESAMPLES
@@ -119,7 +119,9 @@ def write_success_plot(report: Report, path: str | Path) -> Path:
 
 
 def _group_label(rep: GroupReport, n: int) -> str:
-    return f"{rep.key.method}, {rep.key.benchmark}, {rep.key.protocol} (n={n})"
+    # a custom protocol's settings are in the report's tables; the legend only names it custom
+    protocol = rep.key.protocol if rep.key.protocol in PROTOCOL_LABELS else "custom"
+    return f"{rep.key.method}, {rep.key.benchmark}, {protocol} (n={n})"
 
 
 def write_alpha_entropy_plot(report: Report, path: str | Path) -> Path | None:
@@ -138,9 +140,11 @@ def write_alpha_entropy_plot(report: Report, path: str | Path) -> Path | None:
     from matplotlib.figure import Figure
     from matplotlib.ticker import FuncFormatter
 
-    fig = Figure(figsize=(11.0, 4.2), layout="constrained")
+    fig = Figure(figsize=(11.0, 4.2))
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(TRAIN_CURVE_METRICS), squeeze=False)[0]
+    # fixed margins: a layout engine gives up (with a warning) on long legends in small axes
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.13, top=0.86, wspace=0.25)
     linestyles = ("-", "--", ":", "-.")
     for ax, metric in zip(axes, TRAIN_CURVE_METRICS, strict=True):
         positive = True
