@@ -18,9 +18,21 @@ from ptsl_torchrl.objectives import MultiTaskSACLoss
 __all__ = ["make_agent", "make_envs", "make_worker_env_fns"]
 
 
-def _benchmark(cfg: DictConfig) -> str | list[str]:
-    benchmark = cfg.env.benchmark
-    return benchmark if isinstance(benchmark, str) else list(OmegaConf.to_container(benchmark))
+def _train_env_kwargs(cfg: DictConfig) -> dict:
+    """``make_metaworld_env``'s arguments for the training env, but its device."""
+    env_cfg = cfg.env
+    benchmark = env_cfg.benchmark
+    return {
+        # a plain list: the worker factories are pickled
+        "benchmark": benchmark if isinstance(benchmark, str) else list(benchmark),
+        "goals": env_cfg.goals,
+        "max_episode_steps": env_cfg.max_episode_steps,
+        "reward_function_version": env_cfg.reward_function_version,
+        "one_hot": env_cfg.one_hot,
+        "normalize_reward": env_cfg.normalize_reward,
+        "vector_strategy": env_cfg.vector_strategy,
+        "seed": cfg.seed,
+    }
 
 
 def make_envs(
@@ -32,24 +44,18 @@ def make_envs(
     env (``None`` in its place): with ``collector.kind=async`` the workers build their own.
     """
     env_cfg = cfg.env
-    kwargs = {
-        "max_episode_steps": env_cfg.max_episode_steps,
-        "reward_function_version": env_cfg.reward_function_version,
-        "one_hot": env_cfg.one_hot,
-        "seed": cfg.seed,
-        "device": torch.device(cfg.device),
-    }
-    train_env = None
-    if train:
-        train_env = make_metaworld_env(
-            env_cfg.benchmark,
-            goals=env_cfg.goals,
-            vector_strategy=env_cfg.vector_strategy,
-            normalize_reward=env_cfg.normalize_reward,
-            **kwargs,
-        )
+    device = torch.device(cfg.device)
+    train_env = make_metaworld_env(**_train_env_kwargs(cfg), device=device) if train else None
     # Evaluation reports raw returns: its env never normalises rewards.
-    eval_env = make_eval_env(env_cfg.benchmark, protocol=protocol or env_cfg.protocol, **kwargs)
+    eval_env = make_eval_env(
+        env_cfg.benchmark,
+        protocol=protocol or env_cfg.protocol,
+        max_episode_steps=env_cfg.max_episode_steps,
+        reward_function_version=env_cfg.reward_function_version,
+        one_hot=env_cfg.one_hot,
+        seed=cfg.seed,
+        device=device,
+    )
     return train_env, eval_env
 
 
@@ -62,18 +68,10 @@ def make_worker_env_fns(
     (same seed); ``skip_goals`` starts the goal schedules that many episodes in (a resumed run).
     The envs are on the CPU, where the workers step them.
     """
-    env_cfg = cfg.env
     return [
         functools.partial(
             make_metaworld_env,
-            _benchmark(cfg),
-            goals=env_cfg.goals,
-            max_episode_steps=env_cfg.max_episode_steps,
-            reward_function_version=env_cfg.reward_function_version,
-            one_hot=env_cfg.one_hot,
-            normalize_reward=env_cfg.normalize_reward,
-            vector_strategy=env_cfg.vector_strategy,
-            seed=cfg.seed,
+            **_train_env_kwargs(cfg),
             device="cpu",
             task_slice=(int(start), int(stop)),
             skip_goals=skip_goals,

@@ -332,11 +332,6 @@ class SACUpdate:
         self.calls = 0
         self._pending = 0.0
 
-    @property
-    def compiled(self) -> bool:
-        """Whether the fast function differs from the eager one (compile or CUDA graph)."""
-        return self.ready_after > 0
-
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
         index = self.calls - self.warmup  # calls of the fast function before this one
         self.calls += 1
