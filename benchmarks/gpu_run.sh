@@ -61,28 +61,30 @@ export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" WANDB_MODE=offline WANDB_SIL
 } > "$OUT/machine.txt" 2>&1
 log "installed; $(tail -n 1 "$OUT/machine.txt")"
 
-# ---- 2. MT10: each round runs every arm; no new round starts past the time budget, and the
+# One benchmark: each round runs every arm; no new round starts past 2/3 of its budget, and the
 # limit (SIGTERM, then SIGKILL 20 s later) ends a round cut short, keeping the finished runs.
-remaining=$(left)
-budget=$(( remaining * MT10_SHARE / 100 ))
+bench() {  # bench <MT10|MT50> <budget s> <benchmark arguments>
+  local name=$1 budget=$2 lower
+  lower=$(echo "$1" | tr '[:upper:]' '[:lower:]')
+  shift 2
+  # shellcheck disable=SC2086
+  timeout -k 20 "$budget" "$PY" benchmarks/train_throughput.py --device "$DEVICE" \
+    --benchmarks "$name" --methods care_ptsl mtsac --updates $UPDATES "$@" $TT_ARGS \
+    --time-budget $(( budget * 2 / 3 )) --out "$OUT/train_throughput_$lower.json" \
+    > "$OUT/train_throughput_$lower.log" 2>&1 \
+    || log "$name benchmark ended with an error or its time limit (see train_throughput_$lower.log)"
+  log "$name done: $(tail -n 1 "$OUT/train_throughput_$lower.log")"
+}
+
+# ---- 2. MT10
 # shellcheck disable=SC2086
-timeout -k 20 "$budget" "$PY" benchmarks/train_throughput.py --device "$DEVICE" \
-  --benchmarks MT10 --methods care_ptsl mtsac --updates $UPDATES $MT10_ARGS $TT_ARGS \
-  --time-budget $(( budget * 2 / 3 )) --out "$OUT/train_throughput_mt10.json" \
-  > "$OUT/train_throughput_mt10.log" 2>&1 \
-  || log "MT10 benchmark ended with an error or its time limit (see train_throughput_mt10.log)"
-log "MT10 done: $(tail -n 1 "$OUT/train_throughput_mt10.log")"
+bench MT10 $(( $(left) * MT10_SHARE / 100 )) $MT10_ARGS
 
 # ---- 3. MT50, with what is left
 budget=$(( $(left) - 25 ))
 if [ "$budget" -gt 60 ]; then
   # shellcheck disable=SC2086
-  timeout -k 20 "$budget" "$PY" benchmarks/train_throughput.py --device "$DEVICE" \
-    --benchmarks MT50 --methods care_ptsl mtsac --updates $UPDATES $MT50_ARGS $TT_ARGS \
-    --time-budget $(( budget * 2 / 3 )) --out "$OUT/train_throughput_mt50.json" \
-    > "$OUT/train_throughput_mt50.log" 2>&1 \
-    || log "MT50 benchmark ended with an error or its time limit (see train_throughput_mt50.log)"
-  log "MT50 done: $(tail -n 1 "$OUT/train_throughput_mt50.log")"
+  bench MT50 "$budget" $MT50_ARGS
 else
   log "MT50 skipped: ${budget} s left"
 fi
