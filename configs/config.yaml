@@ -26,6 +26,9 @@ eval_episodes: null
 resume: ${if_sweep:auto,false}
 # Stop after this many seconds of wall time, with a last evaluation. null: no limit.
 time_budget_s: null
+# End the run at the first evaluation whose success rate (mean over tasks) is at least this,
+# after a checkpoint when checkpoint_every > 0. null: run to total_steps.
+stop_at_success: null
 progress: true
 threads: null
 run_name: ${preset}__${env.name}__s${seed}

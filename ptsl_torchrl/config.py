@@ -201,6 +201,7 @@ SCHEMA: dict[str, Any] = {
     "eval_episodes": optional(positive_int),
     "resume": resume,
     "time_budget_s": optional(positive_number),
+    "stop_at_success": optional(unit_interval),
     "progress": boolean,
     "threads": optional(positive_int),
     "run_name": text,
@@ -401,6 +402,10 @@ def validate_config(cfg: DictConfig) -> list[str]:
             f"checkpoint_every={cfg.checkpoint_every} must be a multiple of "
             f"env.max_episode_steps={env.max_episode_steps}: checkpoints are taken at episode "
             "boundaries so that a resumed run continues exactly"
+        )
+    if cfg.stop_at_success is not None and not cfg.eval_every:
+        raise ConfigError(
+            f"stop_at_success={cfg.stop_at_success} needs evaluations: set eval_every > 0"
         )
     for key in ("run_name", "sweep_name"):
         if cfg[key] is not None and "/" in cfg[key]:

@@ -339,6 +339,7 @@ def _loop(
     budget = cfg.time_budget_s
     step = done_steps
     stopped_by = None
+    solved = False
     episode = env_cfg.max_episode_steps
     timeit.erase()
     timeit.mark_start("time/collect")
@@ -392,8 +393,13 @@ def _loop(
                 with timeit("time/eval"):
                     last_success = run_eval(step)
             at_boundary = step % episode == 0
+            solved = (
+                cfg.stop_at_success is not None
+                and step % cfg.eval_every == 0
+                and last_success >= cfg.stop_at_success
+            )
             if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
-                stop.signal and at_boundary
+                (stop.signal or (solved and cfg.checkpoint_every)) and at_boundary
             ):
                 with timeit("time/checkpoint"):
                     checkpoint(step, updates_owed)
@@ -402,7 +408,7 @@ def _loop(
             if stop.signal and at_boundary:
                 stopped_by = stop.signal.name
                 break
-            if out_of_time:
+            if out_of_time or solved:
                 break
             bar.update(steps_per_batch)
             bar.set_postfix(
@@ -431,6 +437,7 @@ def _loop(
         "env_steps": step,
         "updates": counters["updates"],
         "eval/success_rate": last_success,
+        "reached_stop_at_success": solved,
         "stopped_by": stopped_by,
         "exit_code": stop.exit_code if stopped_by else 0,
         **train_metrics,
@@ -545,9 +552,11 @@ def main(cfg: DictConfig) -> None:
         )
         requeue_after_stop(metrics["stopped_by"])  # in a submitit job: requeue it (and exit)
         sys.exit(metrics["exit_code"])
+    reached = f" (reached stop_at_success={cfg.stop_at_success})"
     print(
         f"done: {metrics['env_steps']} env steps per task, {metrics['updates']} updates, "
         f"last eval success {metrics['eval/success_rate']:.3f}"
+        + (reached if metrics["reached_stop_at_success"] else "")
     )
 
 

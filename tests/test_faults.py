@@ -97,6 +97,8 @@ BAD_OVERRIDES = [
     ("device=gpu0", "device='gpu0' is not a device"),
     ("eval_episodes=0", "eval_episodes must be a positive integer"),
     ("time_budget_s=0", "time_budget_s"),
+    ("stop_at_success=1.5", r"stop_at_success must be in \(0, 1\]"),
+    ("stop_at_success=0.9 eval_every=0", "stop_at_success=0.9 needs evaluations"),
     ("progress=2", "progress must be true or false"),
     ("env.protocol=mine", r"env.protocol='mine'.*\['paper', 'mwplus'\]"),
     ("env.goals=random", "resample"),

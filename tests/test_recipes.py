@@ -198,6 +198,31 @@ def test_time_budget_stops_with_a_last_evaluation(tmp_path):
     assert steps[0] == 0 and steps[-1] == out["env_steps"]
 
 
+def test_stop_at_success_ends_the_run_after_that_evaluation_with_a_checkpoint(
+    tmp_path, monkeypatch
+):
+    from ptsl_torchrl.checkpoint import load_checkpoint
+
+    real_evaluate, calls = train_recipe.evaluate, []
+
+    def evaluate(*args, **kwargs):  # the third evaluation (env step 40) scores 1
+        out = real_evaluate(*args, **kwargs)
+        calls.append(out["success_rate"])
+        return {**out, "success_rate": 1.0} if len(calls) == 3 else out
+
+    monkeypatch.setattr(train_recipe, "evaluate", evaluate)
+    run_dir = tmp_path / "r"
+    cfg = small_mtsac(
+        run_dir, "total_steps=100", "eval_every=20", "checkpoint_every=30", "stop_at_success=0.9"
+    )
+    out = train_recipe.train(cfg)
+    assert out["env_steps"] == 40 and out["reached_stop_at_success"]
+    assert out["eval/success_rate"] == 1.0
+    assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["env_steps"] == 40
+    scalars = next((run_dir / "csv").iterdir()) / "scalars"
+    assert [s for s, _ in read_csv(scalars / "eval" / "success_rate.csv")] == [0, 20, 40]
+
+
 @pytest.mark.slow  # compiles the update
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 @pytest.mark.filterwarnings("ignore::UserWarning")
