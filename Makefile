@@ -37,9 +37,9 @@ lock:
 lock-check: install
 	$(BIN)/python scripts/lock.py check
 
-## Short MT10 CARE+PTSL training run with evaluation and logging (minutes on a laptop CPU).
+## The quickstart: MT-SAC learns three Meta-World tasks in under five minutes on a 2-core CPU.
 train: install
-	$(BIN)/python recipes/train.py +experiment=quickstart_mt10 $(ARGS)
+	$(BIN)/python recipes/train.py +experiment=quickstart $(ARGS)
 
 ## Lint, the lock check and the fast test tier (what CI runs).
 test: install

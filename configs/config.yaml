@@ -24,7 +24,8 @@ eval_episodes: null
 # this run_dir's checkpoint if there is one, else start). false refuses an existing run_dir.
 # Sweep jobs (-m) default to auto, so that a requeued or re-launched job continues its run.
 resume: ${if_sweep:auto,false}
-# Stop after this many seconds of wall time, with a last evaluation. null: no limit.
+# Stop after this many seconds of wall time, at the next episode boundary, with a last
+# evaluation (and a checkpoint when checkpoint_every > 0). null: no limit.
 time_budget_s: null
 # End the run at the first evaluation whose success rate (mean over tasks) is at least this,
 # after a checkpoint when checkpoint_every > 0. null: run to total_steps.

@@ -388,18 +388,22 @@ def _loop(
                     step,
                 )
                 timeit.erase()
-            out_of_time = budget is not None and time.perf_counter() - start > budget
+            at_boundary = step % episode == 0
+            # the time budget ends the run at an episode boundary, so that it can checkpoint
+            out_of_time = (
+                at_boundary and budget is not None and time.perf_counter() - start > budget
+            )
             if cfg.eval_every and (step % cfg.eval_every == 0 or out_of_time):
                 with timeit("time/eval"):
                     last_success = run_eval(step)
-            at_boundary = step % episode == 0
             solved = (
                 cfg.stop_at_success is not None
                 and step % cfg.eval_every == 0
                 and last_success >= cfg.stop_at_success
             )
+            ending = stop.signal or ((solved or out_of_time) and cfg.checkpoint_every)
             if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or (
-                (stop.signal or (solved and cfg.checkpoint_every)) and at_boundary
+                ending and at_boundary
             ):
                 with timeit("time/checkpoint"):
                     checkpoint(step, updates_owed)

@@ -188,11 +188,14 @@ def test_evaluate_recipe_on_a_saved_checkpoint(tmp_path, capsys):
     assert evaluate_recipe.main([str(tmp_path / "missing")]) == 2
 
 
-def test_time_budget_stops_with_a_last_evaluation(tmp_path):
+def test_time_budget_stops_at_an_episode_end_with_a_last_evaluation_and_checkpoint(tmp_path):
+    from ptsl_torchrl.checkpoint import load_checkpoint
+
     run_dir = tmp_path / "r"
     cfg = small_mtsac(run_dir, "total_steps=400", "time_budget_s=0.001")
     out = train_recipe.train(cfg)
-    assert out["env_steps"] < 400
+    assert out["env_steps"] == 10  # the first episode boundary (10-step episodes)
+    assert load_checkpoint(run_dir / "checkpoint.pt")["counters"]["env_steps"] == 10
     scalars = next((run_dir / "csv").iterdir()) / "scalars"
     steps = [s for s, _ in read_csv(scalars / "eval" / "success_rate.csv")]
     assert steps[0] == 0 and steps[-1] == out["env_steps"]
