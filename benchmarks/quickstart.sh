@@ -16,6 +16,7 @@ SEEDS=${SEEDS:-"1 2 3"}
 RUNS=${RUNS:-runs/quickstart}
 REPORT=${REPORT:-docs/results/quickstart}
 mkdir -p "$RUNS" "$REPORT/runs"
+make -s install  # the install is not timed
 for seed in $SEEDS; do
   dir="$RUNS/s$seed"
   rm -rf "$dir"

@@ -15,11 +15,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 PRESET=${PRESET:-single_task_mtsac}
-MULTI_PRESET=${MULTI_PRESET:-single_task_care_ptsl}
+MULTI_PRESET=${MULTI_PRESET:-single_task_care_ptsl}  # CARE+PTSL on the TASKS together
 TASKS=${TASKS:-"reach-v3 drawer-close-v3 button-press-topdown-v3 window-open-v3"}
 SEEDS=${SEEDS:-"1 2 3"}
 JOBS=${JOBS:-2}
 MULTI=${MULTI:-1}
+MULTI_STEPS=${MULTI_STEPS:-30000}  # env steps per task of the CARE+PTSL runs
 RUNS=${RUNS:-runs/single_task/$PRESET}
 REPORT=${REPORT:-docs/results/single_task}
 EXTRA=${EXTRA:-}
@@ -49,7 +50,8 @@ done
 if [ "$MULTI" = 1 ]; then
   list=$(echo $TASKS | tr ' ' ',')
   for seed in $SEEDS; do
-    run "multi_s${seed}" "+experiment=$MULTI_PRESET" "env.benchmark=[$list]" "seed=$seed" &
+    run "multi_s${seed}" "+experiment=$MULTI_PRESET" "env.benchmark=[$list]" "seed=$seed" \
+      "total_steps=$MULTI_STEPS" &
     while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do sleep 5; done
   done
 fi
