@@ -127,3 +127,19 @@ def test_train_benchmark_ratios_are_paired_by_round():
     assert got[("serial/compiled", "compiled/eager")] == [1.5, 1.0]
     assert got[("async/compiled", "compiled/eager")] == [1.0, 2.0]
     assert [r["median"] for r in ratios if r["arm"] == "async/compiled"] == [3.0, 1.5]
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in BENCHMARKS.glob("*.sh")))
+def test_shell_script_parses_and_its_presets_exist(script):
+    import re
+    import subprocess
+
+    path = BENCHMARKS / script
+    subprocess.run(["bash", "-n", str(path)], check=True)
+    text = path.read_text()
+    experiments = BENCHMARKS.parent / "configs" / "experiment"
+    # every preset the script names in full: PRESET=${PRESET:-name} and +experiment=name
+    names = re.findall(r"PRESET:-([A-Za-z0-9_]+)\}", text)
+    names += re.findall(r"\+experiment=([A-Za-z0-9_]+)(?=[\"\s])", text)
+    for name in names:
+        assert (experiments / f"{name}.yaml").is_file(), f"{script} names a missing preset {name}"
