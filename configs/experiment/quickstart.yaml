@@ -22,6 +22,8 @@ checkpoint_every: 3000
 eval_episodes: 1
 # a slower machine stops early (with a last evaluation) rather than run past five minutes
 time_budget_s: 270
+# networks this small gain little from a second thread, and lose much when the cores are busy
+threads: 1
 model:
   hidden_dim: 256
   num_layers: 2
