@@ -23,6 +23,7 @@ import math
 import os
 import platform
 import re
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -104,7 +105,8 @@ def write_success_plot(report: Report, path: str | Path) -> Path:
             ax.plot(c.steps, c.mean, marker="o", markersize=3, color=color, label=label)
             if len(rep.runs) > 1:
                 ax.fill_between(c.steps, c.mean - c.sem, c.mean + c.sem, color=color, alpha=0.2)
-        ax.set_title(f"{benchmark}\n{protocol_label(protocol)}", fontsize=9)
+        title = textwrap.fill(f"{benchmark}, {protocol_label(protocol)}", width=70)
+        ax.set_title(title, fontsize=9)
         ax.set_xlabel("environment steps per task")
         ax.set_ylabel("mean success rate")
         ax.set_ylim(-0.02, 1.02)
