@@ -143,3 +143,36 @@ def test_shell_script_parses_and_its_presets_exist(script):
     names += re.findall(r"\+experiment=([A-Za-z0-9_]+)(?=[\"\s])", text)
     for name in names:
         assert (experiments / f"{name}.yaml").is_file(), f"{script} names a missing preset {name}"
+
+
+def test_q_check_compares_critic_values_with_discounted_returns(tmp_path):
+    from recipe_utils import compose_config, load_recipe
+
+    run_dir = tmp_path / "run"
+    cfg = compose_config(
+        [
+            "env=single_task",
+            "env.benchmark=[reach-v3,drawer-close-v3]",
+            "model=mtsac",
+            "model.hidden_dim=16",
+            "logger=csv",
+            "progress=false",
+            "threads=1",
+            f"run_dir={run_dir}",
+            "env.max_episode_steps=10",
+            "total_steps=20",
+            "eval_every=0",
+            "checkpoint_every=20",
+            "algo.init_random_steps=10",
+            "algo.batch_size=20",
+        ]
+    )
+    load_recipe("train").train(cfg)
+    result = _load("q_check").check(run_dir, steps=[0, 9])
+    assert result["env_steps"] == 20 and set(result["tasks"]) == {"reach-v3", "drawer-close-v3"}
+    for modes in result["tasks"].values():
+        assert set(modes) == {"mean", "sampled"}
+        for row in modes.values():
+            assert set(row["steps"]) == {"0", "9"} and row["alpha"] > 0
+            for cell in row["steps"].values():
+                assert math.isfinite(cell["Q"]) and math.isfinite(cell["G"])
