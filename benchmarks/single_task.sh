@@ -7,10 +7,13 @@
 #   bash benchmarks/single_task.sh                        # every task, 2 runs at a time
 #   PRESET=single_task_sanity_mtsac bash benchmarks/single_task.sh
 #   TASKS="reach-v3" SEEDS="1" JOBS=1 bash benchmarks/single_task.sh
+#   PRESET=single_task_sanity_fast_mtsac MULTI_PRESET=single_task_sanity_fast_care_ptsl \
+#     STEPS_reach_v3=9000 STEPS_window_open_v3=24000 bash benchmarks/single_task.sh
 #
-# Each run uses one thread (JOBS runs share the cores). Runs go to $RUNS (kept out of git;
-# a stopped run is continued from its checkpoint, a finished one is left as it is), the report to $REPORT; each run's CSV logs and
-# metadata are copied to $REPORT/runs so that the report can be regenerated without rerunning.
+# Each run uses one thread (JOBS runs share the cores). Runs go to $RUNS (kept out of git; a
+# stopped run is continued from its checkpoint, a finished one is left as it is), the report to
+# $REPORT; each run's CSV logs and metadata are copied to $REPORT/runs/$PRESET so that the
+# report can be regenerated without rerunning.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -21,6 +24,7 @@ SEEDS=${SEEDS:-"1 2 3"}
 JOBS=${JOBS:-2}
 MULTI=${MULTI:-1}
 MULTI_STEPS=${MULTI_STEPS:-30000}  # env steps per task of the CARE+PTSL runs
+MULTI_TIME_S=${MULTI_TIME_S:-900}  # and their wall-time limit: 15 minutes of one core
 RUNS=${RUNS:-runs/single_task/$PRESET}
 REPORT=${REPORT:-docs/results/single_task}
 EXTRA=${EXTRA:-}
@@ -51,7 +55,7 @@ if [ "$MULTI" = 1 ]; then
   list=$(echo $TASKS | tr ' ' ',')
   for seed in $SEEDS; do
     run "multi_s${seed}" "+experiment=$MULTI_PRESET" "env.benchmark=[$list]" "seed=$seed" \
-      "total_steps=$MULTI_STEPS" &
+      "total_steps=$MULTI_STEPS" "time_budget_s=$MULTI_TIME_S" &
     while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do sleep 5; done
   done
 fi
