@@ -55,9 +55,13 @@ def check(run_dir: Path, steps: list[int], seed: int = 0) -> dict:
     loss.load_state_dict(state["loss"])
     gamma, horizon = float(cfg.algo.gamma), int(cfg.env.max_episode_steps)
     torch.manual_seed(seed)
+    alpha = loss.log_alpha.detach().exp().reshape(-1)  # one per task
     out = {"run": str(run_dir), "env_steps": int(state["counters"]["env_steps"]), "tasks": {}}
-    for mode, exploration in (("mean", ExplorationType.DETERMINISTIC), ("sampled", None)):
-        with set_exploration_type(exploration or ExplorationType.RANDOM):
+    for mode, exploration in (
+        ("mean", ExplorationType.DETERMINISTIC),
+        ("sampled", ExplorationType.RANDOM),
+    ):
+        with set_exploration_type(exploration):
             td = env.rollout(horizon, actor, break_when_any_done=False)
             last = td[:, -1]["next"].select(keys.OBSERVATION, keys.TASK_ID).clone()
             actor(last)  # the policy's action at s_T, same exploration as the rollout
@@ -70,7 +74,6 @@ def check(run_dir: Path, steps: list[int], seed: int = 0) -> dict:
         for t in reversed(range(horizon)):
             running = rewards[:, t] + gamma * running
             returns[:, t] = running
-        alpha = loss.log_alpha.detach().exp().reshape(-1)  # one per task
         for i, name in enumerate(names):
             rows = out["tasks"].setdefault(name, {})
             rows[mode] = {
@@ -78,9 +81,9 @@ def check(run_dir: Path, steps: list[int], seed: int = 0) -> dict:
                 "return": float(rewards[i].sum()),
                 "reward_range": [float(rewards[i].min()), float(rewards[i].max())],
                 "mean_log_prob": float(log_prob[i].mean()),
+                "alpha": float(alpha[i]),
                 "steps": {str(t): {"Q": float(q[i, t]), "G": float(returns[i, t])} for t in steps},
             }
-            rows[mode]["alpha"] = float(alpha[i] if alpha.numel() > 1 else alpha[0])
     env.close()
     return out
 
