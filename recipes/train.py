@@ -556,11 +556,11 @@ def main(cfg: DictConfig) -> None:
         )
         requeue_after_stop(metrics["stopped_by"])  # in a submitit job: requeue it (and exit)
         sys.exit(metrics["exit_code"])
-    reached = f" (reached stop_at_success={cfg.stop_at_success})"
+    reached = metrics["reached_stop_at_success"]
     print(
         f"done: {metrics['env_steps']} env steps per task, {metrics['updates']} updates, "
         f"last eval success {metrics['eval/success_rate']:.3f}"
-        + (reached if metrics["reached_stop_at_success"] else "")
+        + (f" (reached stop_at_success={cfg.stop_at_success})" if reached else "")
     )
 
 
