@@ -176,3 +176,45 @@ def test_q_check_compares_critic_values_with_discounted_returns(tmp_path):
             assert set(row["steps"]) == {"0", "9"} and row["alpha"] > 0
             for cell in row["steps"].values():
                 assert math.isfinite(cell["Q"]) and math.isfinite(cell["G"])
+
+
+def test_mt10_script_runs_every_method_on_the_same_budget():
+    """benchmarks/mt10_mwplus_cpu.sh: each method's paper preset, the same overrides for all."""
+    import re
+
+    from omegaconf import OmegaConf
+    from recipe_utils import compose_config
+
+    from ptsl_torchrl.config import validate_config
+
+    text = (BENCHMARKS / "mt10_mwplus_cpu.sh").read_text()
+    methods = re.search(r'METHODS=\$\{METHODS:-"([^"]+)"\}', text).group(1).split()
+    assert methods == ["care_ptsl", "ptsl", "care", "mtsac_matched"]
+    # the overrides the script's run() passes, with its defaults for the shell variables
+    call = re.search(r"recipes/train\.py (.*?)>>", text, re.S).group(1)
+    values = {
+        "TOTAL_STEPS": re.search(r"TOTAL_STEPS:-(\d+)", text).group(1),
+        "EVAL_EVERY": re.search(r"EVAL_EVERY:-(\d+)", text).group(1),
+    }
+    tokens = [t.strip('"') for t in call.replace("\\\n", " ").split()]
+    assert tokens[0] == "+experiment=$1_mt10_mwplus", tokens
+    tokens = [t for t in tokens[1:] if t != "$EXTRA" and not t.startswith(("seed=", "run_dir="))]
+    overrides = [re.sub(r"\$(\w+)", lambda m: values[m.group(1)], t) for t in tokens]
+    budget = None
+    for method in methods:
+        exp = f"+experiment={method}_mt10_mwplus"
+        cfg = compose_config([exp, *overrides])
+        validate_config(cfg)
+        assert cfg.env.protocol == "mwplus" and cfg.env.goals == "resample"
+        assert cfg.env.max_episode_steps == 500 and cfg.env.reward_function_version == "v2"
+        # the SAC values are the presets' own, and the budget is the same for every method
+        preset = compose_config([exp])
+        for key in ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr", "alpha_init"):
+            assert cfg.algo[key] == preset.algo[key]
+        this = {
+            "algo": OmegaConf.to_container(cfg.algo),
+            **{k: cfg[k] for k in ("total_steps", "eval_every", "eval_episodes", "threads")},
+        }
+        assert budget in (None, this), method
+        budget = this
+    assert budget["algo"]["batch_size"] == 320 and budget["algo"]["utd_ratio"] == 0.5

@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# MT10 under the Meta-World+ protocol (resampled goals, 500-step episodes, v2 reward) on CPU:
+# CARE+PTSL, PTSL, CARE and MT-SAC at the same parameter budget, 3 seeds each, with one
+# CPU budget for every method; then the report (curves with CI bands, IQM and mean with 95 %
+# stratified-bootstrap CIs, per-task success, alpha and entropy, wall time) under docs/results/.
+#
+#   bash benchmarks/mt10_mwplus_cpu.sh                     # 2 runs at a time, one thread each
+#   TOTAL_STEPS=30000 bash benchmarks/mt10_mwplus_cpu.sh   # continue every run to 30k steps
+#   METHODS="mtsac_matched" SEEDS="1" JOBS=1 bash benchmarks/mt10_mwplus_cpu.sh
+#
+# The methods run their paper presets (<method>_mt10_mwplus: architecture and SAC values
+# unchanged); only the budget below differs from the presets, and it is the same for all:
+#   total_steps    env steps per task ($TOTAL_STEPS)
+#   batch 320      32 transitions per task (the presets: 1280)
+#   utd_ratio 0.5  one update every 2 vector-env steps (the presets: 1.0)
+#   eval           10 of each task's 50 goals, every $EVAL_EVERY steps (the presets: all 50)
+# Runs go to $RUNS (kept out of git). A stopped run continues from its checkpoint, and a run
+# that reached an earlier TOTAL_STEPS continues to the new one. Each run's CSV logs and
+# metadata are copied to $REPORT/runs so that the report can be regenerated without rerunning.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+METHODS=${METHODS:-"care_ptsl ptsl care mtsac_matched"}
+SEEDS=${SEEDS:-"1 2 3"}
+JOBS=${JOBS:-2}
+TOTAL_STEPS=${TOTAL_STEPS:-15000}
+EVAL_EVERY=${EVAL_EVERY:-3000}
+RUNS=${RUNS:-runs/mt10_mwplus_cpu}
+REPORT=${REPORT:-docs/results/mt10_mwplus_cpu}
+STEPS=${STEPS:-0,6000,final}  # the report's budgets (env steps per task)
+EXTRA=${EXTRA:-}
+mkdir -p "$RUNS"
+
+run() {  # run <method> <seed>
+  local name="$1_s$2"
+  local dir="$RUNS/$name"
+  "$PY" recipes/train.py "+experiment=$1_mt10_mwplus" "seed=$2" "run_dir=$dir" \
+    "total_steps=$TOTAL_STEPS" algo.batch_size=320 algo.utd_ratio=0.5 \
+    "eval_every=$EVAL_EVERY" eval_episodes=10 "checkpoint_every=$EVAL_EVERY" \
+    logger=csv logger.log_every=1000 progress=false threads=1 resume=auto $EXTRA \
+    >> "$dir.log" 2>&1 || echo "run $name failed: see $dir.log"
+  echo "$name: $(tail -n 1 "$dir.log")"
+}
+
+start=$(date +%s)
+# Seeds outside, methods inside: if the machine is stopped early, every method has its seeds
+# 1..k rather than some methods none.
+for seed in $SEEDS; do
+  for method in $METHODS; do
+    run "$method" "$seed" &
+    while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do sleep 5; done
+  done
+done
+wait
+echo "all runs done in $(( $(date +%s) - start )) s"
+
+# Keep what the report needs (metadata, config, CSV logs: well under 1 MB a run) in the repo.
+mkdir -p "$REPORT/runs"
+for dir in "$RUNS"/*/; do
+  name=$(basename "$dir")
+  [ -f "$dir/run_meta.json" ] || continue
+  mkdir -p "$REPORT/runs/$name"
+  cp "$dir/run_meta.json" "$dir/config.yaml" "$REPORT/runs/$name/"
+  rm -rf "$REPORT/runs/$name/csv" && cp -r "$dir/csv" "$REPORT/runs/$name/csv"
+done
+"$PY" recipes/report.py "$REPORT/runs" --out "$REPORT" --steps "$STEPS"
+echo "report: $REPORT/report.md"
