@@ -5,11 +5,15 @@
 # stratified-bootstrap CIs, per-task success, alpha and entropy, wall time) under docs/results/.
 #
 #   bash benchmarks/mt10_mwplus_cpu.sh                     # 2 runs at a time, one thread each
+#   VARIANT=fast bash benchmarks/mt10_mwplus_cpu.sh        # the labelled variant below
 #   TOTAL_STEPS=30000 bash benchmarks/mt10_mwplus_cpu.sh   # continue every run to 30k steps
 #   METHODS="mtsac_matched" SEEDS="1" JOBS=1 bash benchmarks/mt10_mwplus_cpu.sh
 #
 # The methods run their paper presets (<method>_mt10_mwplus: architecture and SAC values
-# unchanged); only the budget below differs from the presets, and it is the same for all:
+# unchanged). VARIANT=fast changes two SAC values for every method, as the single-task
+# sanity presets do: alpha from 0.1 (presets: 1.0) and learning rates 1e-3 (presets: 3e-4),
+# which shorten the temperature phase. The budget below differs from the presets, the same
+# for all methods and both variants:
 #   total_steps    env steps per task ($TOTAL_STEPS)
 #   batch 320      32 transitions per task (the presets: 1280)
 #   utd_ratio 0.5  one update every 2 vector-env steps (the presets: 1.0)
@@ -23,12 +27,18 @@ PY=${PY:-.venv/bin/python}
 METHODS=${METHODS:-"care_ptsl ptsl care mtsac_matched"}
 SEEDS=${SEEDS:-"1 2 3"}
 JOBS=${JOBS:-2}
-TOTAL_STEPS=${TOTAL_STEPS:-15000}
+VARIANT=${VARIANT:-preset}
+TOTAL_STEPS=${TOTAL_STEPS:-12000}
 EVAL_EVERY=${EVAL_EVERY:-3000}
-RUNS=${RUNS:-runs/mt10_mwplus_cpu}
-REPORT=${REPORT:-docs/results/mt10_mwplus_cpu}
+RUNS=${RUNS:-runs/mt10_mwplus_cpu/$VARIANT}
+REPORT=${REPORT:-docs/results/mt10_mwplus_cpu_$VARIANT}
 STEPS=${STEPS:-0,6000,final}  # the report's budgets (env steps per task)
 EXTRA=${EXTRA:-}
+case $VARIANT in
+  preset) SAC="" ;;
+  fast) SAC="algo.alpha_init=0.1 algo.actor_lr=1e-3 algo.critic_lr=1e-3 algo.alpha_lr=1e-3" ;;
+  *) echo "VARIANT must be preset or fast, not '$VARIANT'" >&2; exit 2 ;;
+esac
 mkdir -p "$RUNS"
 
 run() {  # run <method> <seed>
@@ -37,7 +47,7 @@ run() {  # run <method> <seed>
   "$PY" recipes/train.py "+experiment=$1_mt10_mwplus" "seed=$2" "run_dir=$dir" \
     "total_steps=$TOTAL_STEPS" algo.batch_size=320 algo.utd_ratio=0.5 \
     "eval_every=$EVAL_EVERY" eval_episodes=10 "checkpoint_every=$EVAL_EVERY" \
-    logger=csv logger.log_every=1000 progress=false threads=1 resume=auto $EXTRA \
+    logger=csv logger.log_every=1000 progress=false threads=1 resume=auto $SAC $EXTRA \
     >> "$dir.log" 2>&1 || echo "run $name failed: see $dir.log"
   echo "$name: $(tail -n 1 "$dir.log")"
 }

@@ -178,7 +178,8 @@ def test_q_check_compares_critic_values_with_discounted_returns(tmp_path):
                 assert math.isfinite(cell["Q"]) and math.isfinite(cell["G"])
 
 
-def test_mt10_script_runs_every_method_on_the_same_budget():
+@pytest.mark.parametrize("variant", ["preset", "fast"])
+def test_mt10_script_runs_every_method_on_the_same_budget(variant):
     """benchmarks/mt10_mwplus_cpu.sh: each method's paper preset, the same overrides for all."""
     import re
 
@@ -195,22 +196,27 @@ def test_mt10_script_runs_every_method_on_the_same_budget():
     values = {
         "TOTAL_STEPS": re.search(r"TOTAL_STEPS:-(\d+)", text).group(1),
         "EVAL_EVERY": re.search(r"EVAL_EVERY:-(\d+)", text).group(1),
+        "SAC": re.search(rf'\n  {variant}\) SAC="([^"]*)" ;;', text).group(1),
     }
     tokens = [t.strip('"') for t in call.replace("\\\n", " ").split()]
     assert tokens[0] == "+experiment=$1_mt10_mwplus", tokens
     tokens = [t for t in tokens[1:] if t != "$EXTRA" and not t.startswith(("seed=", "run_dir="))]
-    overrides = [re.sub(r"\$(\w+)", lambda m: values[m.group(1)], t) for t in tokens]
+    overrides = " ".join(re.sub(r"\$(\w+)", lambda m: values[m.group(1)], t) for t in tokens)
+    changed = {"alpha_init": 0.1, "actor_lr": 1e-3, "critic_lr": 1e-3, "alpha_lr": 1e-3}
     budget = None
     for method in methods:
         exp = f"+experiment={method}_mt10_mwplus"
-        cfg = compose_config([exp, *overrides])
+        cfg = compose_config([exp, *overrides.split()])
         validate_config(cfg)
         assert cfg.env.protocol == "mwplus" and cfg.env.goals == "resample"
         assert cfg.env.max_episode_steps == 500 and cfg.env.reward_function_version == "v2"
-        # the SAC values are the presets' own, and the budget is the same for every method
+        # the SAC values are the presets' own (but the labelled variant's two changes), and
+        # the budget is the same for every method
         preset = compose_config([exp])
         for key in ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr", "alpha_init"):
-            assert cfg.algo[key] == preset.algo[key]
+            want = changed[key] if variant == "fast" and key in changed else preset.algo[key]
+            assert cfg.algo[key] == want, (method, key)
+        assert cfg.model == preset.model
         this = {
             "algo": OmegaConf.to_container(cfg.algo),
             **{k: cfg[k] for k in ("total_steps", "eval_every", "eval_episodes", "threads")},
