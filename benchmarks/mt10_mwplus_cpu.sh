@@ -64,14 +64,8 @@ done
 wait
 echo "all runs done in $(( $(date +%s) - start )) s"
 
-# Keep what the report needs (metadata, config, CSV logs: well under 1 MB a run) in the repo.
-mkdir -p "$REPORT/runs"
 for dir in "$RUNS"/*/; do
-  name=$(basename "$dir")
-  [ -f "$dir/run_meta.json" ] || continue
-  mkdir -p "$REPORT/runs/$name"
-  cp "$dir/run_meta.json" "$dir/config.yaml" "$REPORT/runs/$name/"
-  rm -rf "$REPORT/runs/$name/csv" && cp -r "$dir/csv" "$REPORT/runs/$name/csv"
+  [ -f "$dir/run_meta.json" ] && bash benchmarks/keep_logs.sh "$dir" "$REPORT/runs/$(basename "$dir")"
 done
 "$PY" recipes/report.py "$REPORT/runs" --out "$REPORT" --steps "$STEPS"
 echo "report: $REPORT/report.md"

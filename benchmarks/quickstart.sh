@@ -28,8 +28,7 @@ for seed in $SEEDS; do
   echo "seed $seed: $wall s: $last"
   mkdir -p "$REPORT/runs/s$seed"
   printf '%s\t%s\n' "$wall" "$last" > "$REPORT/runs/s$seed/wall_time.tsv"
-  cp "$dir/run_meta.json" "$dir/config.yaml" "$REPORT/runs/s$seed/"
-  rm -rf "$REPORT/runs/s$seed/csv" && cp -r "$dir/csv" "$REPORT/runs/s$seed/csv"
+  bash benchmarks/keep_logs.sh "$dir" "$REPORT/runs/s$seed"
 done
 "$PY" recipes/report.py "$REPORT/runs" --out "$REPORT" --steps 0,3000,6000,final --threshold 0.66
 times="$REPORT/wall_times.md"

@@ -62,13 +62,8 @@ fi
 wait
 echo "all runs done in $(( $(date +%s) - start )) s"
 
-# Keep what the report needs (metadata, config, CSV logs: a few hundred kB a run) in the repo.
-mkdir -p "$REPORT/runs"
 for dir in "$RUNS"/*/; do
-  name=$(basename "$dir")
-  mkdir -p "$REPORT/runs/$name"
-  cp "$dir/run_meta.json" "$dir/config.yaml" "$REPORT/runs/$name/"
-  rm -rf "$REPORT/runs/$name/csv" && cp -r "$dir/csv" "$REPORT/runs/$name/csv"
+  bash benchmarks/keep_logs.sh "$dir" "$REPORT/runs/$PRESET/$(basename "$dir")"
 done
 "$PY" recipes/report.py "$REPORT/runs" --out "$REPORT" --steps 0,3000,6000,final --threshold 0.9
 echo "report: $REPORT/report.md"

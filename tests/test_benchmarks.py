@@ -224,3 +224,26 @@ def test_mt10_script_runs_every_method_on_the_same_budget(variant):
         assert budget in (None, this), method
         budget = this
     assert budget["algo"]["batch_size"] == 320 and budget["algo"]["utd_ratio"] == 0.5
+
+
+def test_keep_logs_copies_what_the_report_reads_and_refuses_a_non_run(tmp_path):
+    import subprocess
+
+    run = tmp_path / "run"
+    (run / "csv" / "x" / "scalars" / "eval").mkdir(parents=True)
+    (run / "csv" / "x" / "scalars" / "eval" / "success_rate.csv").write_text("0,0.0\n")
+    (run / "run_meta.json").write_text("{}")
+    (run / "config.yaml").write_text("seed: 1\n")
+    (run / "checkpoint.pt").write_bytes(b"big")
+    dest = tmp_path / "kept" / "s1"
+    script = str(BENCHMARKS / "keep_logs.sh")
+    subprocess.run(["bash", script, str(run), str(dest)], check=True)
+    assert sorted(p.name for p in dest.iterdir()) == ["config.yaml", "csv", "run_meta.json"]
+    assert (dest / "csv" / "x" / "scalars" / "eval" / "success_rate.csv").read_text() == "0,0.0\n"
+    # a second copy replaces the logs rather than nesting them
+    subprocess.run(["bash", script, str(run), str(dest)], check=True)
+    assert not (dest / "csv" / "csv").exists()
+    (run / "config.yaml").unlink()
+    bad = subprocess.run(["bash", script, str(run), str(tmp_path / "other")], capture_output=True)
+    assert bad.returncode == 1 and b"has no config.yaml" in bad.stderr
+    assert not (tmp_path / "other").exists()
