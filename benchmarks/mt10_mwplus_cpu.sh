@@ -35,8 +35,9 @@ REPORT=${REPORT:-docs/results/mt10_mwplus_cpu_$VARIANT}
 STEPS=${STEPS:-0,6000,final}  # the report's budgets (env steps per task)
 EXTRA=${EXTRA:-}
 case $VARIANT in
-  preset) SAC="" ;;
-  fast) SAC="algo.alpha_init=0.1 algo.actor_lr=1e-3 algo.critic_lr=1e-3 algo.alpha_lr=1e-3" ;;
+  preset) SAC="" LABEL="" ;;
+  fast) SAC="algo.alpha_init=0.1 algo.actor_lr=1e-3 algo.critic_lr=1e-3 algo.alpha_lr=1e-3"
+        LABEL=_fast ;;  # the method's name in the logs and the report: <preset>_fast
   *) echo "VARIANT must be preset or fast, not '$VARIANT'" >&2; exit 2 ;;
 esac
 mkdir -p "$RUNS"
@@ -44,7 +45,8 @@ mkdir -p "$RUNS"
 run() {  # run <method> <seed>
   local name="$1_s$2"
   local dir="$RUNS/$name"
-  "$PY" recipes/train.py "+experiment=$1_mt10_mwplus" "seed=$2" "run_dir=$dir" \
+  "$PY" recipes/train.py "+experiment=$1_mt10_mwplus" "preset=$1_mt10_mwplus$LABEL" \
+    "seed=$2" "run_dir=$dir" \
     "total_steps=$TOTAL_STEPS" algo.batch_size=320 algo.utd_ratio=0.5 \
     "eval_every=$EVAL_EVERY" eval_episodes=10 "checkpoint_every=$EVAL_EVERY" \
     logger=csv logger.log_every=1000 progress=false threads=1 resume=auto $SAC $EXTRA \

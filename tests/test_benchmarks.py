@@ -196,17 +196,20 @@ def test_mt10_script_runs_every_method_on_the_same_budget(variant):
     values = {
         "TOTAL_STEPS": re.search(r"TOTAL_STEPS:-(\d+)", text).group(1),
         "EVAL_EVERY": re.search(r"EVAL_EVERY:-(\d+)", text).group(1),
-        "SAC": re.search(rf'\n  {variant}\) SAC="([^"]*)" ;;', text).group(1),
+        "SAC": re.search(rf'\n  {variant}\) SAC="([^"]*)"', text).group(1),
+        "LABEL": {"preset": "", "fast": "_fast"}[variant],
     }
     tokens = [t.strip('"') for t in call.replace("\\\n", " ").split()]
-    assert tokens[0] == "+experiment=$1_mt10_mwplus", tokens
-    tokens = [t for t in tokens[1:] if t != "$EXTRA" and not t.startswith(("seed=", "run_dir="))]
+    assert tokens[:2] == ["+experiment=$1_mt10_mwplus", "preset=$1_mt10_mwplus$LABEL"], tokens
+    assert re.search(rf"\n {{2,}}LABEL={values['LABEL']} ;;", text) or variant == "preset"
+    tokens = [t for t in tokens[2:] if t != "$EXTRA" and not t.startswith(("seed=", "run_dir="))]
     overrides = " ".join(re.sub(r"\$(\w+)", lambda m: values[m.group(1)], t) for t in tokens)
     changed = {"alpha_init": 0.1, "actor_lr": 1e-3, "critic_lr": 1e-3, "alpha_lr": 1e-3}
     budget = None
     for method in methods:
         exp = f"+experiment={method}_mt10_mwplus"
-        cfg = compose_config([exp, *overrides.split()])
+        label = f"preset={method}_mt10_mwplus{values['LABEL']}"
+        cfg = compose_config([exp, label, *overrides.split()])
         validate_config(cfg)
         assert cfg.env.protocol == "mwplus" and cfg.env.goals == "resample"
         assert cfg.env.max_episode_steps == 500 and cfg.env.reward_function_version == "v2"
