@@ -59,7 +59,7 @@ logger:
 preset: care_ptsl_mt10_mwplus
 seed: 1
 device: cpu
-total_steps: 15000
+total_steps: 12000
 eval_every: 3000
 checkpoint_every: 3000
 eval_episodes: 10
@@ -69,6 +69,6 @@ stop_at_success: null
 progress: false
 threads: 1
 run_name: care_ptsl_mt10_mwplus__mt10__s1
-run_dir: runs/mt10_mwplus_cpu/care_ptsl_s1
+run_dir: runs/mt10_mwplus_cpu/preset/care_ptsl_s1
 sweep_name: null
 sweep_dir: null
