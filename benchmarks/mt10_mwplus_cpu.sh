@@ -17,7 +17,7 @@
 #   total_steps    env steps per task ($TOTAL_STEPS)
 #   batch 320      32 transitions per task (the presets: 1280)
 #   utd_ratio 0.5  one update every 2 vector-env steps (the presets: 1.0)
-#   eval           10 of each task's 50 goals, every $EVAL_EVERY steps (the presets: all 50)
+#   eval           the first 10 of each task's 50 goals, every $EVAL_EVERY steps (presets: all 50)
 # Runs go to $RUNS (kept out of git). A stopped run continues from its checkpoint, and a run
 # that reached an earlier TOTAL_STEPS continues to the new one. Each run's CSV logs and
 # metadata are copied to $REPORT/runs so that the report can be regenerated without rerunning.
@@ -67,7 +67,9 @@ wait
 echo "all runs done in $(( $(date +%s) - start )) s"
 
 for dir in "$RUNS"/*/; do
-  [ -f "$dir/run_meta.json" ] && bash benchmarks/keep_logs.sh "$dir" "$REPORT/runs/$(basename "$dir")"
+  if [ -f "$dir/run_meta.json" ]; then  # a run that failed before its start writes none
+    bash benchmarks/keep_logs.sh "$dir" "$REPORT/runs/$(basename "$dir")"
+  fi
 done
 "$PY" recipes/report.py "$REPORT/runs" --out "$REPORT" --steps "$STEPS"
 echo "report: $REPORT/report.md"

@@ -196,12 +196,13 @@ def test_mt10_script_runs_every_method_on_the_same_budget(variant):
     values = {
         "TOTAL_STEPS": re.search(r"TOTAL_STEPS:-(\d+)", text).group(1),
         "EVAL_EVERY": re.search(r"EVAL_EVERY:-(\d+)", text).group(1),
-        "SAC": re.search(rf'\n  {variant}\) SAC="([^"]*)"', text).group(1),
-        "LABEL": {"preset": "", "fast": "_fast"}[variant],
     }
+    # the variant's branch of the script's case: SAC="..." and LABEL=...
+    branch = re.search(rf'\n  {variant}\) SAC="([^"]*)"\s+LABEL=("?)(\w*)\2 ;;', text)
+    values["SAC"], values["LABEL"] = branch.group(1), branch.group(3)
+    assert values["LABEL"] == {"preset": "", "fast": "_fast"}[variant]
     tokens = [t.strip('"') for t in call.replace("\\\n", " ").split()]
     assert tokens[:2] == ["+experiment=$1_mt10_mwplus", "preset=$1_mt10_mwplus$LABEL"], tokens
-    assert re.search(rf"\n {{2,}}LABEL={values['LABEL']} ;;", text) or variant == "preset"
     tokens = [t for t in tokens[2:] if t != "$EXTRA" and not t.startswith(("seed=", "run_dir="))]
     overrides = " ".join(re.sub(r"\$(\w+)", lambda m: values[m.group(1)], t) for t in tokens)
     changed = {"alpha_init": 0.1, "actor_lr": 1e-3, "critic_lr": 1e-3, "alpha_lr": 1e-3}
