@@ -251,3 +251,43 @@ def test_keep_logs_copies_what_the_report_reads_and_refuses_a_non_run(tmp_path):
     bad = subprocess.run(["bash", script, str(run), str(tmp_path / "other")], capture_output=True)
     assert bad.returncode == 1 and b"has no config.yaml" in bad.stderr
     assert not (tmp_path / "other").exists()
+
+
+@pytest.mark.parametrize("protocol", ["paper", "mwplus"])
+def test_cpu_learning_script_runs_both_methods_on_the_same_budget(protocol):
+    """benchmarks/cpu_learning.sh: the cpu_smoke presets, 3 seeds, one budget for both methods."""
+    import re
+
+    from omegaconf import OmegaConf
+    from recipe_utils import compose_config
+
+    from ptsl_torchrl.config import validate_config
+
+    text = (BENCHMARKS / "cpu_learning.sh").read_text()
+    methods = re.search(r'METHODS=\$\{METHODS:-"([^"]+)"\}', text).group(1).split()
+    assert methods == ["care_ptsl", "mtsac"]
+    assert re.search(r'SEEDS=\$\{SEEDS:-"([^"]+)"\}', text).group(1).split() == ["1", "2", "3"]
+    total = re.search(r"TOTAL_STEPS:-(\d+)", text).group(1)
+    call = re.search(r"recipes/train\.py (.*?)>>", text, re.S).group(1)
+    tokens = [t.strip('"') for t in call.replace("\\\n", " ").split()]
+    assert tokens[0] == "+experiment=cpu_smoke_$1_$PROTOCOL", tokens
+    assert "total_steps=$TOTAL_STEPS" in tokens and "resume=auto" in tokens
+    budget = None
+    for method in methods:
+        cfg = compose_config([f"+experiment=cpu_smoke_{method}_{protocol}", f"total_steps={total}"])
+        validate_config(cfg)
+        # the script's default budget is the presets' own
+        assert (
+            cfg.total_steps
+            == compose_config([f"+experiment=cpu_smoke_{method}_{protocol}"]).total_steps
+        )
+        assert cfg.env.protocol == protocol
+        if protocol == "paper":
+            assert cfg.env.goals == "fixed" and cfg.env.max_episode_steps == 150
+        this = {
+            "algo": OmegaConf.to_container(cfg.algo),
+            **{k: cfg[k] for k in ("total_steps", "eval_every", "eval_episodes")},
+        }
+        assert budget in (None, this), method
+        budget = this
+    assert budget["algo"]["batch_size"] == 320 and budget["algo"]["utd_ratio"] == 0.5

@@ -3,7 +3,7 @@
 # Meta-World+ protocol (resampled goals, 500-step episodes, v2 reward).
 # Budget sized for <= 40 minutes on 2 CPU cores: 30,000 env steps per task (300,000
 # transitions), 15,000 updates (update-to-data ratio 0.5) at batch 320 (32 per task).
-# benchmarks/cpu_learning.sh runs it for 2 seeds and writes the report.
+# benchmarks/cpu_learning.sh runs it for 3 seeds and writes the report.
 defaults:
   - override /env: mt10
   - override /model: mtsac

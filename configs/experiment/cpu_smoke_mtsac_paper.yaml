@@ -3,7 +3,7 @@
 # PTSL paper protocol (fixed goals, 150-step episodes, v1 reward normalised as the reference does; 1 eval episode/task).
 # Budget sized for <= 40 minutes on 2 CPU cores: 30,000 env steps per task (300,000
 # transitions), 15,000 updates (update-to-data ratio 0.5) at batch 320 (32 per task).
-# benchmarks/cpu_learning.sh runs it for 2 seeds and writes the report.
+# benchmarks/cpu_learning.sh runs it for 3 seeds and writes the report.
 defaults:
   - override /env: mt10_paper
   - override /model: mtsac
