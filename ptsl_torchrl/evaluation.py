@@ -25,12 +25,11 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 from ptsl_torchrl import keys
 from ptsl_torchrl.envs import make_metaworld_env
+from ptsl_torchrl.protocols import GOALS_PER_TASK
 
 __all__ = ["GOALS_PER_TASK", "PROTOCOLS", "evaluate", "make_eval_env", "metrics_to_log"]
 
 PROTOCOLS = ("paper", "mwplus")
-#: Meta-World pre-samples 50 goals per task.
-GOALS_PER_TASK = 50
 
 
 def make_eval_env(

@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 
 __all__ = [
     "CUSTOM_PREFIX",
+    "GOALS_PER_TASK",
     "NAMED_PROTOCOLS",
     "PROTOCOL_LABELS",
     "ProtocolSettings",
@@ -55,7 +56,12 @@ class ProtocolSettings(NamedTuple):
         reward = f"{self.reward_function_version} reward" + (
             ", normalised" if self.normalize_reward else ""
         )
-        where = "the training goals" if self.eval_goals == "training" else "all 50 goals in turn"
+        if self.eval_goals == "training":
+            where = "the training goals"
+        elif self.eval_episodes < GOALS_PER_TASK:  # every evaluation starts again from goal 0
+            where = f"the first {self.eval_episodes} of the {GOALS_PER_TASK} goals"
+        else:  # episode k runs goal k mod 50
+            where = f"all {GOALS_PER_TASK} goals in turn"
         return (
             f"{self.goals} goals, {self.max_episode_steps} steps, {reward}, "
             f"{self.eval_episodes} eval episode{'s' if self.eval_episodes != 1 else ''} "
@@ -63,10 +69,12 @@ class ProtocolSettings(NamedTuple):
         )
 
 
+#: Meta-World pre-samples this many goals per task; the Meta-World+ eval cycles through them.
+GOALS_PER_TASK = 50
 #: The protocols reported by name.
 NAMED_PROTOCOLS: dict[str, ProtocolSettings] = {
     "paper": ProtocolSettings("fixed", 150, "v1", True, "training", 1),
-    "mwplus": ProtocolSettings("resample", 500, "v2", False, "all", 50),
+    "mwplus": ProtocolSettings("resample", 500, "v2", False, "all", GOALS_PER_TASK),
 }
 #: Labels of the named protocols, printed next to every number.
 PROTOCOL_LABELS: dict[str, str] = {
@@ -76,7 +84,7 @@ PROTOCOL_LABELS: dict[str, str] = {
 #: A run that matches no named protocol has the protocol ``f"{CUSTOM_PREFIX}<settings>"``.
 CUSTOM_PREFIX = "custom: "
 #: Eval episodes per task of each eval-goal mode when the config leaves it unset (null).
-_DEFAULT_EPISODES = {"paper": 1, "mwplus": 50}
+_DEFAULT_EPISODES = {"paper": 1, "mwplus": GOALS_PER_TASK}
 
 
 def protocol_of(env: Mapping[str, Any], eval_episodes: int | None) -> str:

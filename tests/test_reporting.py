@@ -209,7 +209,13 @@ def _config_yaml(env: dict, eval_episodes: int | None = None) -> str:
         (
             MWPLUS_ENV,
             10,
-            "custom: resample goals, 500 steps, v2 reward, 10 eval episodes per task on all 50 "
+            "custom: resample goals, 500 steps, v2 reward, 10 eval episodes per task on the "
+            "first 10 of the 50 goals",
+        ),
+        (
+            MWPLUS_ENV,
+            100,
+            "custom: resample goals, 500 steps, v2 reward, 100 eval episodes per task on all 50 "
             "goals in turn",
         ),
         (
