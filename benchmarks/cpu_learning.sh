@@ -33,7 +33,7 @@ run() {  # run <method> <seed>
   "$PY" recipes/train.py "+experiment=cpu_smoke_$1_$PROTOCOL" "seed=$2" "run_dir=$dir" \
     "total_steps=$TOTAL_STEPS" logger=csv progress=false \
     threads=$(( $(nproc) / JOBS > 0 ? $(nproc) / JOBS : 1 )) resume=auto $EXTRA \
-    >> "$dir.log" 2>&1 || echo "run $name failed: see $dir.log"
+    >> "$dir.log" 2>&1 || echo "run $name ended with exit code $?: see $dir.log"
   echo "$name: $(tail -n 1 "$dir.log")"
 }
 

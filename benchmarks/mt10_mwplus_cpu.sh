@@ -50,7 +50,7 @@ run() {  # run <method> <seed>
     "total_steps=$TOTAL_STEPS" algo.batch_size=320 algo.utd_ratio=0.5 \
     "eval_every=$EVAL_EVERY" eval_episodes=10 "checkpoint_every=$EVAL_EVERY" \
     logger=csv logger.log_every=1000 progress=false threads=1 resume=auto $SAC $EXTRA \
-    >> "$dir.log" 2>&1 || echo "run $name failed: see $dir.log"
+    >> "$dir.log" 2>&1 || echo "run $name ended with exit code $?: see $dir.log"
   echo "$name: $(tail -n 1 "$dir.log")"
 }
 

@@ -37,7 +37,7 @@ run() {  # run <name> <overrides...>
   local name=$1; shift
   local dir="$RUNS/$name"
   "$PY" recipes/train.py "$@" "run_dir=$dir" logger=csv progress=false threads=1 \
-    resume=auto $EXTRA > "$dir.log" 2>&1 || echo "run $name failed: see $dir.log"
+    resume=auto $EXTRA > "$dir.log" 2>&1 || echo "run $name ended with exit code $?: see $dir.log"
   echo "$name: $(tail -n 1 "$dir.log")"
 }
 
