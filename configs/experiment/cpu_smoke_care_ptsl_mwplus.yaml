@@ -1,7 +1,7 @@
 # @package _global_
 # CPU learning check: CARE+PTSL (care_ptsl_mt10_v3 shape, 1.87 M parameters counted the paper's way) on all 10 MT10 tasks,
 # Meta-World+ protocol (resampled goals, 500-step episodes, v2 reward).
-# Budget sized for <= 40 minutes on 2 CPU cores: 30,000 env steps per task (300,000
+# Budget: 30,000 env steps per task (300,000
 # transitions), 15,000 updates (update-to-data ratio 0.5) at batch 320 (32 per task).
 # benchmarks/cpu_learning.sh runs it for 3 seeds and writes the report.
 defaults:

@@ -1,0 +1,65 @@
+env:
+  name: mt10_paper
+  benchmark: MT10
+  protocol: paper
+  goals: fixed
+  max_episode_steps: 150
+  reward_function_version: v1
+  one_hot: false
+  normalize_reward: true
+  vector_strategy: sync
+model:
+  arch: mtsac
+  hidden_dim: 400
+  num_layers: 3
+  one_hot_task_id: false
+algo:
+  gamma: 0.99
+  tau: 0.005
+  tau_encoder: 0.05
+  actor_lr: 0.0003
+  critic_lr: 0.0003
+  alpha_lr: 0.0003
+  alpha_init: 1.0
+  alpha_loss_form: alpha
+  target_entropy: auto
+  loss_function: l2
+  update_order: sequential
+  batch_size: 320
+  buffer_size: 1000000
+  buffer_storage: tensor
+  sampler: task_balanced
+  init_random_steps: 1500
+  random_phase_burst: false
+  utd_ratio: 0.5
+  env_steps_per_batch: 1
+  compile: false
+  cudagraphs: false
+  compile_warmup: 1
+collector:
+  kind: serial
+  num_workers: 1
+  weight_sync_every: 1
+logger:
+  backend: csv
+  mode: offline
+  project: ptsl_torchrl
+  entity: null
+  group: null
+  log_every: 1500
+preset: cpu_smoke_mtsac
+seed: 1
+device: cpu
+total_steps: 30000
+eval_every: 3000
+checkpoint_every: 6000
+eval_episodes: null
+resume: auto
+time_budget_s: null
+stop_at_success: null
+progress: false
+threads: 1
+run_name: cpu_smoke_mtsac__mt10_paper__s1
+run_dir: runs/cpu_smoke/paper/mtsac_s1
+sweep_name: null
+sweep_dir: null
