@@ -1,8 +1,8 @@
 # @package _global_
 # CPU learning check: CARE+PTSL (care_ptsl_mt10_v3 shape, 1.87 M parameters counted the paper's way) on all 10 MT10 tasks,
 # Meta-World+ protocol (resampled goals, 500-step episodes, v2 reward).
-# Budget: 30,000 env steps per task (300,000
-# transitions), 15,000 updates (update-to-data ratio 0.5) at batch 320 (32 per task).
+# Budget: 30,000 env steps per task (300,000 transitions), 14,250 updates (update-to-data
+# ratio 0.5 after 1,500 random steps) at batch 320 (32 per task).
 # benchmarks/cpu_learning.sh runs it for 3 seeds and writes the report.
 defaults:
   - override /env: mt10
