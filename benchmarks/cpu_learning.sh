@@ -49,10 +49,6 @@ done
 wait
 echo "all runs done in $(( $(date +%s) - start )) s"
 
-for dir in "$RUNS"/*/; do
-  if [ -f "$dir/run_meta.json" ]; then  # a run that failed before its start writes none
-    bash benchmarks/keep_logs.sh "$dir" "$REPORT/runs/$(basename "$dir")"
-  fi
-done
+bash benchmarks/keep_all_logs.sh "$RUNS" "$REPORT/runs"
 "$PY" recipes/report.py "$REPORT/runs" --out "$REPORT" --steps "$STEPS"
 echo "report: $REPORT/report.md"

@@ -178,12 +178,19 @@ def test_q_check_compares_critic_values_with_discounted_returns(tmp_path):
                 assert math.isfinite(cell["Q"]) and math.isfinite(cell["G"])
 
 
+def _budget(cfg, *extra: str) -> dict:
+    """What a learning-check script must keep equal across methods: SAC values and schedule."""
+    from omegaconf import OmegaConf
+
+    keys = ("total_steps", "eval_every", "eval_episodes", *extra)
+    return {"algo": OmegaConf.to_container(cfg.algo), **{k: cfg[k] for k in keys}}
+
+
 @pytest.mark.parametrize("variant", ["preset", "fast"])
 def test_mt10_script_runs_every_method_on_the_same_budget(variant):
     """benchmarks/mt10_mwplus_cpu.sh: each method's paper preset, the same overrides for all."""
     import re
 
-    from omegaconf import OmegaConf
     from recipe_utils import compose_config
 
     from ptsl_torchrl.config import validate_config
@@ -221,10 +228,7 @@ def test_mt10_script_runs_every_method_on_the_same_budget(variant):
             want = changed[key] if variant == "fast" and key in changed else preset.algo[key]
             assert cfg.algo[key] == want, (method, key)
         assert cfg.model == preset.model
-        this = {
-            "algo": OmegaConf.to_container(cfg.algo),
-            **{k: cfg[k] for k in ("total_steps", "eval_every", "eval_episodes", "threads")},
-        }
+        this = _budget(cfg, "threads")
         assert budget in (None, this), method
         budget = this
     assert budget["algo"]["batch_size"] == 320 and budget["algo"]["utd_ratio"] == 0.5
@@ -258,7 +262,6 @@ def test_cpu_learning_script_runs_both_methods_on_the_same_budget(protocol):
     """benchmarks/cpu_learning.sh: the cpu_smoke presets, 3 seeds, one budget for both methods."""
     import re
 
-    from omegaconf import OmegaConf
     from recipe_utils import compose_config
 
     from ptsl_torchrl.config import validate_config
@@ -284,10 +287,21 @@ def test_cpu_learning_script_runs_both_methods_on_the_same_budget(protocol):
         assert cfg.env.protocol == protocol
         if protocol == "paper":
             assert cfg.env.goals == "fixed" and cfg.env.max_episode_steps == 150
-        this = {
-            "algo": OmegaConf.to_container(cfg.algo),
-            **{k: cfg[k] for k in ("total_steps", "eval_every", "eval_episodes")},
-        }
+        this = _budget(cfg)
         assert budget in (None, this), method
         budget = this
     assert budget["algo"]["batch_size"] == 320 and budget["algo"]["utd_ratio"] == 0.5
+
+
+def test_keep_all_logs_copies_every_run_and_skips_a_folder_without_metadata(tmp_path):
+    import subprocess
+
+    runs = tmp_path / "runs"
+    for name in ("a_s1", "b_s1"):
+        (runs / name / "csv").mkdir(parents=True)
+        (runs / name / "run_meta.json").write_text("{}")
+        (runs / name / "config.yaml").write_text("seed: 1\n")
+    (runs / "failed_s2").mkdir()  # a run that failed before its start
+    dest = tmp_path / "kept"
+    subprocess.run(["bash", str(BENCHMARKS / "keep_all_logs.sh"), str(runs), str(dest)], check=True)
+    assert sorted(p.name for p in dest.iterdir()) == ["a_s1", "b_s1"]
