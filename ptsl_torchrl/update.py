@@ -252,7 +252,7 @@ def make_sac_update(
         # one the critic and actor losses used, as in the joint order
         log_prob = metadata["log_prob"]
         statistics = loss.task_statistics(log_prob, task_id)
-        loss_alpha = loss._reduce_loss(loss.alpha_loss(log_prob, task_id), tensordict=batch)
+        loss_alpha = loss.reduced_alpha_loss(log_prob, task_id, batch)
         if optimizers.alpha is not None:
             optimizers.alpha.zero_grad(set_to_none=True)
             loss_alpha.backward()

@@ -470,6 +470,26 @@ def test_sequential_update_follows_the_paper_order() -> None:
     torch.testing.assert_close(metrics["loss_actor"], loss_actor.detach())
 
 
+@pytest.mark.parametrize("order", ORDERS)
+def test_update_weights_the_temperature_loss_by_priority(order: str) -> None:
+    # A prioritized buffer's weights reach all three losses in both orders: the α loss an update
+    # reports is the loss's own forward value on the same batch and random draws.
+    batch = _batch(BALANCED)
+    batch["priority_weight"] = torch.tensor([0.1, 3.0, 0.5, 1.0, 2.0, 0.2])
+    _, _, update = _make_update(order)
+    torch.manual_seed(4)
+    metrics = update(batch.clone())
+
+    ref = _make_loss()
+    torch.manual_seed(4)
+    expected = ref(batch.clone())
+    unweighted = _make_loss()
+    torch.manual_seed(4)
+    plain = unweighted(batch.exclude("priority_weight"))
+    torch.testing.assert_close(metrics["loss_alpha"], expected["loss_alpha"].detach())
+    assert not torch.allclose(expected["loss_alpha"], plain["loss_alpha"])
+
+
 def test_update_with_fixed_alpha_and_bad_arguments() -> None:
     loss = _make_loss(fixed_alpha=True)
     optimizers = make_sac_optimizers(loss)

@@ -538,6 +538,29 @@ class MultiTaskSACLoss(SACLoss):
     def _alpha_loss(self, log_prob: Tensor, task_id: Tensor | None = None) -> Tensor:
         return self.alpha_loss(log_prob, task_id)
 
+    def reduced_alpha_loss(
+        self, log_prob: Tensor, task_id: Tensor | None, tensordict: TensorDictBase
+    ) -> Tensor:
+        """Temperature loss reduced as the actor and Q losses are.
+
+        The loss's ``reduction``, each sample weighted by the batch's ``priority_weight`` entry
+        (as set by ``use_prioritized_weights``): what :meth:`forward` returns as
+        ``loss_alpha``, for updates that step the three losses one after the other.
+
+        Args:
+            log_prob: log π(a|s) of fresh actions, shape ``*B``.
+            task_id: int64 task index of each sample, shape ``*B`` (see :meth:`alpha_loss`).
+            tensordict: the batch the log-probabilities come from.
+
+        Returns:
+            The reduced loss (shape ``*B`` with ``reduction="none"``).
+        """
+        return self._reduce_loss(
+            self.alpha_loss(log_prob, task_id),
+            tensordict=tensordict,
+            weights=self._maybe_get_priority_weight(tensordict),
+        )
+
     def task_statistics(self, log_prob: Tensor, task_id: Tensor) -> dict[str, Tensor]:
         """Detached α and entropy summaries, overall and per task.
 
@@ -582,11 +605,7 @@ class MultiTaskSACLoss(SACLoss):
         loss_qvalue, value_metadata = self.qvalue_v2_loss(tensordict)
         loss_actor, actor_metadata = self.actor_loss(tensordict)
         log_prob = actor_metadata["log_prob"]
-        loss_alpha = self._reduce_loss(
-            self.alpha_loss(log_prob, task_id),
-            tensordict=tensordict,
-            weights=self._maybe_get_priority_weight(tensordict),
-        )
+        loss_alpha = self.reduced_alpha_loss(log_prob, task_id, tensordict)
         if self.write_td_error:
             tensordict.set(self.tensor_keys.priority, value_metadata["td_error"])
         if loss_actor.shape != loss_qvalue.shape:
