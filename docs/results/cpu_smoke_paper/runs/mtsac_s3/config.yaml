@@ -50,7 +50,7 @@ logger:
 preset: cpu_smoke_mtsac
 seed: 3
 device: cpu
-total_steps: 30000
+total_steps: 60000
 eval_every: 3000
 checkpoint_every: 6000
 eval_episodes: null
