@@ -62,8 +62,6 @@ fi
 wait
 echo "all runs done in $(( $(date +%s) - start )) s"
 
-for dir in "$RUNS"/*/; do
-  bash benchmarks/keep_logs.sh "$dir" "$REPORT/runs/$PRESET/$(basename "$dir")"
-done
+bash benchmarks/keep_all_logs.sh "$RUNS" "$REPORT/runs/$PRESET"
 "$PY" recipes/report.py "$REPORT/runs" --out "$REPORT" --steps 0,3000,6000,final --threshold 0.9
 echo "report: $REPORT/report.md"
