@@ -145,10 +145,12 @@ def test_shell_script_parses_and_its_presets_exist(script):
         assert (experiments / f"{name}.yaml").is_file(), f"{script} names a missing preset {name}"
 
 
-def test_q_check_compares_critic_values_with_discounted_returns(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """A 20-step MT-SAC run on two single tasks, with its checkpoint."""
     from recipe_utils import compose_config, load_recipe
 
-    run_dir = tmp_path / "run"
+    run_dir = tmp_path_factory.mktemp("tiny") / "run"
     cfg = compose_config(
         [
             "env=single_task",
@@ -168,6 +170,11 @@ def test_q_check_compares_critic_values_with_discounted_returns(tmp_path):
         ]
     )
     load_recipe("train").train(cfg)
+    return run_dir
+
+
+def test_q_check_compares_critic_values_with_discounted_returns(tiny_run):
+    run_dir = tiny_run
     result = _load("q_check").check(run_dir, steps=[0, 9])
     assert result["env_steps"] == 20 and set(result["tasks"]) == {"reach-v3", "drawer-close-v3"}
     for modes in result["tasks"].values():
@@ -176,6 +183,20 @@ def test_q_check_compares_critic_values_with_discounted_returns(tmp_path):
             assert set(row["steps"]) == {"0", "9"} and row["alpha"] > 0
             for cell in row["steps"].values():
                 assert math.isfinite(cell["Q"]) and math.isfinite(cell["G"])
+
+
+@pytest.mark.filterwarnings("ignore:Constant\\(s\\) may be too high:UserWarning")
+def test_rollout_trace_follows_the_policy_and_the_scripted_expert(tiny_run, monkeypatch, capsys):
+    module = _load("rollout_trace")
+    for scripted in (False, True):
+        names, td, env_steps = module.trace(tiny_run, scripted=scripted)
+        assert names == ["reach-v3", "drawer-close-v3"]
+        assert td.batch_size == torch.Size([2, 10]) and env_steps == (0 if scripted else 20)
+        assert torch.isfinite(td["action"]).all() and td["action"].abs().max() <= 1.0
+    monkeypatch.setattr(sys, "argv", ["rollout_trace", str(tiny_run), "--every", "5"])
+    module.main()
+    out = capsys.readouterr().out
+    assert "policy at env step 20" in out and out.count("first success at step") == 2
 
 
 def _budget(cfg, *extra: str) -> dict:
