@@ -174,8 +174,7 @@ def tiny_run(tmp_path_factory) -> Path:
 
 
 def test_q_check_compares_critic_values_with_discounted_returns(tiny_run):
-    run_dir = tiny_run
-    result = _load("q_check").check(run_dir, steps=[0, 9])
+    result = _load("q_check").check(tiny_run, steps=[0, 9])
     assert result["env_steps"] == 20 and set(result["tasks"]) == {"reach-v3", "drawer-close-v3"}
     for modes in result["tasks"].values():
         assert set(modes) == {"mean", "sampled"}
