@@ -3,6 +3,7 @@ the helpers whose results the benchmarks rely on."""
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import math
@@ -10,6 +11,7 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 import torch
 
@@ -196,6 +198,30 @@ def test_rollout_trace_follows_the_policy_and_the_scripted_expert(tiny_run, monk
     module.main()
     out = capsys.readouterr().out
     assert "policy at env step 20" in out and out.count("first success at step") == 2
+
+
+def test_reward_probe_drives_the_gripper_through_the_waypoints(tiny_run, monkeypatch, capsys):
+    module = _load("reward_probe")
+    points = [np.array([0.0, 0.6, 0.25]), np.array([0.05, 0.65, 0.2])]
+    rows = module.probe(tiny_run, points, task="drawer-close-v3", hold=40)
+    assert len(rows) == 2
+    for row, point in zip(rows, points, strict=True):
+        assert np.abs(np.array(row["hand"]) - point).max() < 0.01
+        assert math.isfinite(row["reward"]) and row["tcp_to_object"] > 0
+        assert {"success", "grasp_reward", "in_place_reward"} <= set(row)
+    with pytest.raises(ValueError, match="not in the run's tasks"):
+        module.probe(tiny_run, points, task="push-v3")
+    with pytest.raises(ValueError, match="hold must be"):
+        module.probe(tiny_run, points, hold=0)
+    with pytest.raises(ValueError, match="exceed the env's episode"):
+        module.probe(tiny_run, points * 10, hold=30)
+    with pytest.raises(argparse.ArgumentTypeError, match="x,y,z"):
+        module.parse_point("0.1,0.2")
+    monkeypatch.setattr(
+        sys, "argv", ["reward_probe", str(tiny_run), "--to=0,0.6,0.25", "--hold", "20"]
+    )
+    module.main()
+    assert "grasp_reward" in capsys.readouterr().out
 
 
 def _budget(cfg, *extra: str) -> dict:
