@@ -50,7 +50,7 @@ logger:
 preset: mtsac_matched_mt10_mwplus_fast
 seed: 1
 device: cpu
-total_steps: 24000
+total_steps: 30000
 eval_every: 3000
 checkpoint_every: 3000
 eval_episodes: 10
