@@ -24,14 +24,11 @@ import json
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
+from run_loading import load_run
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from ptsl_torchrl import keys
-from ptsl_torchrl.builders import make_agent, make_envs
-from ptsl_torchrl.checkpoint import load_checkpoint
-from ptsl_torchrl.config import validate_config
 
 
 @torch.no_grad()
@@ -46,17 +43,12 @@ def q_values(loss, td: TensorDict) -> torch.Tensor:
 
 @torch.no_grad()
 def check(run_dir: Path, steps: list[int], seed: int = 0) -> dict:
-    cfg = OmegaConf.load(run_dir / "config.yaml")
-    cfg.device = "cpu"
-    names = validate_config(cfg)
-    state = load_checkpoint(run_dir / "checkpoint.pt", required=("loss", "counters"))
-    _, env = make_envs(cfg, train=False)
-    actor, loss = make_agent(cfg, env)
-    loss.load_state_dict(state["loss"])
+    run = load_run(run_dir)
+    cfg, names, env, actor, loss = run.cfg, run.names, run.env, run.actor, run.loss
     gamma, horizon = float(cfg.algo.gamma), int(cfg.env.max_episode_steps)
     torch.manual_seed(seed)
     alpha = loss.log_alpha.detach().exp().reshape(-1)  # one per task
-    out = {"run": str(run_dir), "env_steps": int(state["counters"]["env_steps"]), "tasks": {}}
+    out = {"run": str(run_dir), "env_steps": run.env_steps, "tasks": {}}
     for mode, exploration in (
         ("mean", ExplorationType.DETERMINISTIC),
         ("sampled", ExplorationType.RANDOM),

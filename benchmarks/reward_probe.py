@@ -23,10 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
-
-from ptsl_torchrl.builders import make_envs
-from ptsl_torchrl.config import validate_config
+from run_loading import load_run
 
 GAIN = 25.0  # Meta-World's scripted policies move the hand with this proportional gain
 INFO_KEYS = ("success", "near_object", "grasp_reward", "in_place_reward", "obj_to_target")
@@ -55,14 +52,12 @@ def probe(
         raise ValueError(f"hold must be >= 1 step, got {hold}")
     if not -1.0 <= gripper <= 1.0:
         raise ValueError(f"gripper must be in [-1, 1] (1: closed), got {gripper}")
-    cfg = OmegaConf.load(run_dir / "config.yaml")
-    cfg.device = "cpu"
-    names = validate_config(cfg)
-    task = names[0] if task is None else task
-    if task not in names:
-        raise ValueError(f"task {task!r} is not in the run's tasks {names}")
-    _, env = make_envs(cfg, train=False)
+    run = load_run(run_dir, agent=False)
+    env, names = run.env, run.names
     try:
+        task = names[0] if task is None else task
+        if task not in names:
+            raise ValueError(f"task {task!r} is not in the run's tasks {names}")
         env.reset()
         # The TorchRL env forwards unknown attributes to the gymnasium vector env it wraps.
         raw = env.base_env.envs[names.index(task)].unwrapped

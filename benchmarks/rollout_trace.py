@@ -19,14 +19,11 @@ from pathlib import Path
 
 import torch
 from metaworld.policies import ENV_POLICY_MAP
-from omegaconf import OmegaConf
+from run_loading import load_run
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from ptsl_torchrl import keys
-from ptsl_torchrl.builders import make_agent, make_envs
-from ptsl_torchrl.checkpoint import load_checkpoint
-from ptsl_torchrl.config import validate_config
 
 
 def scripted_policy(names: list[str]):
@@ -50,23 +47,12 @@ def scripted_policy(names: list[str]):
 
 @torch.no_grad()
 def trace(run_dir: Path, scripted: bool) -> tuple[list[str], TensorDict, int]:
-    cfg = OmegaConf.load(run_dir / "config.yaml")
-    cfg.device = "cpu"
-    names = validate_config(cfg)
-    _, env = make_envs(cfg, train=False)
-    horizon = int(cfg.env.max_episode_steps)
-    env_steps = 0
-    if scripted:
-        policy = scripted_policy(names)
-    else:
-        state = load_checkpoint(run_dir / "checkpoint.pt", required=("loss", "counters"))
-        policy, loss = make_agent(cfg, env)
-        loss.load_state_dict(state["loss"])
-        env_steps = int(state["counters"]["env_steps"])
+    run = load_run(run_dir, agent=not scripted)
+    policy = scripted_policy(run.names) if scripted else run.actor
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.rollout(horizon, policy, break_when_any_done=False)
-    env.close()
-    return names, td, env_steps
+        td = run.env.rollout(int(run.cfg.env.max_episode_steps), policy, break_when_any_done=False)
+    run.env.close()
+    return run.names, td, run.env_steps
 
 
 def main() -> None:
